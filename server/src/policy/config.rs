@@ -1,0 +1,110 @@
+//! The whole model's configuration: one section per module, each defaulting to the paper.
+
+use super::diffusion::DiffusionConfig;
+use super::encoders::ObservationConfig;
+use super::inverse_dynamics::InverseDynamicsConfig;
+use super::skill_predictor::SkillPredictorConfig;
+use super::unet1d::UNetConfig;
+use super::vq::VqConfig;
+use serde::{Deserialize, Serialize};
+
+/// Language encoder settings (the encoder itself is frozen and not part of the checkpoint).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LanguageConfig {
+    /// Width of a token from the encoder (384 for all-MiniLM-L6-v2).
+    pub hidden_size: usize,
+    /// Longest instruction, in tokens.
+    pub max_tokens: usize,
+}
+
+impl Default for LanguageConfig {
+    fn default() -> Self {
+        Self { hidden_size: 384, max_tokens: 64 }
+    }
+}
+
+/// Every setting of a SkillDiffuser model.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ModelConfig {
+    /// What the policy observes.
+    pub observation: ObservationConfig,
+    /// Action size.
+    pub action_dim: usize,
+    /// Lower action bounds (actions are clipped to them).
+    pub action_low: Vec<f32>,
+    /// Upper action bounds.
+    pub action_high: Vec<f32>,
+    /// Planning horizon H: latents per plan, the current one included.
+    pub horizon: usize,
+    /// Environment steps between replans. A plan of H latents has H−1 transitions, so at most
+    /// H−1 (the public code's evaluation also replans every H−1 = 7 steps).
+    pub replan_every: usize,
+    /// Language encoder settings.
+    pub language: LanguageConfig,
+    /// High-level skill predictor.
+    pub skill_predictor: SkillPredictorConfig,
+    /// Skill codebook.
+    pub vq: VqConfig,
+    /// Low-level ε-model.
+    pub unet: UNetConfig,
+    /// Diffusion process and samplers.
+    pub diffusion: DiffusionConfig,
+    /// Inverse dynamics.
+    pub inverse_dynamics: InverseDynamicsConfig,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        Self {
+            observation: ObservationConfig::default(),
+            action_dim: 5,
+            action_low: vec![-1.0; 5],
+            action_high: vec![1.0; 5],
+            horizon: 8,
+            replan_every: 7,
+            language: LanguageConfig::default(),
+            skill_predictor: SkillPredictorConfig::default(),
+            vq: VqConfig::default(),
+            unet: UNetConfig::default(),
+            diffusion: DiffusionConfig::default(),
+            inverse_dynamics: InverseDynamicsConfig::default(),
+        }
+    }
+}
+
+impl ModelConfig {
+    /// Checks the settings fit together, naming the first field that does not.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        use anyhow::ensure;
+        ensure!(self.horizon >= 2, "model.horizon must be at least 2, got {}", self.horizon);
+        ensure!(
+            (1..self.horizon).contains(&self.replan_every),
+            "model.replan_every must be in 1..={} (horizon − 1), got {}",
+            self.horizon - 1,
+            self.replan_every
+        );
+        ensure!(self.action_dim > 0, "model.action_dim must be positive");
+        ensure!(
+            self.action_low.len() == self.action_dim && self.action_high.len() == self.action_dim,
+            "model.action_low/action_high must have action_dim = {} values",
+            self.action_dim
+        );
+        ensure!(
+            self.action_low.iter().zip(&self.action_high).all(|(l, h)| l < h),
+            "model.action_low must be below model.action_high"
+        );
+        ensure!(self.observation.latent_dim() > 0, "model.observation has no dimensions");
+        ensure!(self.skill_predictor.context >= 1, "model.skill_predictor.context must be at least 1");
+        ensure!(self.skill_predictor.max_timestep >= 1, "model.skill_predictor.max_timestep must be at least 1");
+        ensure!(self.vq.num_codes >= 1, "model.vq.num_codes must be at least 1");
+        ensure!(self.diffusion.schedule.timesteps >= 1, "model.diffusion.schedule.timesteps must be at least 1");
+        ensure!(
+            (0.0..1.0).contains(&self.diffusion.condition_dropout),
+            "model.diffusion.condition_dropout must be in [0, 1)"
+        );
+        self.unet.validate(self.horizon).map_err(|e| anyhow::anyhow!("model.{e}"))?;
+        Ok(())
+    }
+}

@@ -1,0 +1,267 @@
+//! One step of SkillDiffuser's inference algorithm, for a batch of episodes at once.
+//!
+//! `plan_step(model, sampler, [(episode state, observation, instruction)])` →
+//! `[(new episode state, skill code, planned latents, action)]`. An episode replans when it has
+//! no plan or its plan is `replan_every` steps old: the skill predictor reads the instruction and
+//! the last C observed latents, the codebook picks a skill, and the diffusion model samples H
+//! latents from the current one. Every step (replanning or not) acts closed-loop:
+//! `a = Ψ(observed s_t, planned ŝ_{k+1})`, k = steps since the plan was made. All episodes that
+//! replan share one skill-predictor call and one sampling call; each draws its noise from its own
+//! seeded stream, so a batch gives the same plans as its episodes run one by one.
+
+use super::diffusion::{self, Sampler};
+use super::encoders::ObservationBatch;
+use super::language::InstructionEmbedding;
+use super::model::SkillDiffuser;
+use super::rng::Rng;
+use super::skill_predictor::SkillInputs;
+use candle_core::{DType, Device, Result, Tensor};
+use std::collections::VecDeque;
+use std::sync::Arc;
+use std::time::Instant;
+
+/// A plan the episode is following.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Plan {
+    /// Normalised latents, `H × D` row-major; row 0 is the latent it was planned from.
+    pub latents: Vec<f32>,
+    /// Episode step at which it was made.
+    pub made_at: u64,
+    /// The skill code it is conditioned on.
+    pub skill: u32,
+}
+
+/// Everything the planner remembers about one episode between steps.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeState {
+    /// Steps taken so far.
+    pub step: u64,
+    /// The seed the episode started with.
+    pub seed: u64,
+    /// The last C normalised latents with their steps, oldest first.
+    history: VecDeque<(u64, Vec<f32>)>,
+    /// The current plan.
+    plan: Option<Plan>,
+    rng: Rng,
+}
+
+impl EpisodeState {
+    /// A fresh episode whose sampling noise comes from `seed`.
+    pub fn new(seed: u64) -> Self {
+        Self { step: 0, seed, history: VecDeque::new(), plan: None, rng: Rng::new(seed) }
+    }
+
+    /// The plan being followed, if any.
+    pub fn plan(&self) -> Option<&Plan> {
+        self.plan.as_ref()
+    }
+}
+
+/// One observation, as it arrives.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Observation {
+    /// A state vector.
+    State(Vec<f32>),
+    /// An RGB8 image, row-major HWC.
+    Image {
+        /// Rows.
+        height: usize,
+        /// Columns.
+        width: usize,
+        /// `height × width × 3` bytes.
+        rgb: Vec<u8>,
+    },
+}
+
+/// One episode's input to a step.
+#[derive(Debug, Clone)]
+pub struct StepInput {
+    /// Its state before the step.
+    pub episode: EpisodeState,
+    /// What it observes now.
+    pub observation: Observation,
+    /// Its encoded instruction.
+    pub instruction: Arc<InstructionEmbedding>,
+    /// Replan now even if the plan is still fresh.
+    pub force_replan: bool,
+}
+
+/// One episode's result of a step.
+#[derive(Debug, Clone)]
+pub struct StepOutput {
+    /// Its state after the step.
+    pub episode: EpisodeState,
+    /// The skill code being followed.
+    pub skill: u32,
+    /// Whether this step made a new plan.
+    pub replanned: bool,
+    /// The plan's latents in latent units (un-normalised), `H × D`.
+    pub plan: Vec<f32>,
+    /// The action to take, clipped to the bounds.
+    pub action: Vec<f32>,
+}
+
+/// Wall time of the stages of one batched step, in nanoseconds.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct StageTimes {
+    /// Observation encoding and normalisation.
+    pub encode_ns: u64,
+    /// Skill prediction and quantisation.
+    pub skill_ns: u64,
+    /// Diffusion sampling.
+    pub denoise_ns: u64,
+    /// Inverse dynamics.
+    pub inverse_ns: u64,
+}
+
+fn observation_batch(inputs: &[StepInput]) -> Result<ObservationBatch> {
+    let dev = Device::Cpu;
+    match &inputs[0].observation {
+        Observation::State(_) => {
+            let mut v = Vec::new();
+            for i in inputs {
+                match &i.observation {
+                    Observation::State(s) => v.extend_from_slice(s),
+                    _ => candle_core::bail!("a batch mixes state and image observations"),
+                }
+            }
+            let d = v.len() / inputs.len();
+            Ok(ObservationBatch::State(Tensor::from_vec(v, (inputs.len(), d), &dev)?))
+        }
+        Observation::Image { height, width, .. } => {
+            let (h, w) = (*height, *width);
+            let mut v = Vec::new();
+            for i in inputs {
+                match &i.observation {
+                    Observation::Image { height, width, rgb } if (*height, *width) == (h, w) => v.extend_from_slice(rgb),
+                    _ => candle_core::bail!("a batch mixes observation kinds or image sizes"),
+                }
+            }
+            Ok(ObservationBatch::Image(Tensor::from_vec(v, (inputs.len(), h, w, 3), &dev)?))
+        }
+    }
+}
+
+/// Skill-predictor inputs for the episodes in `which`, language padded to the longest.
+fn skill_inputs(model: &SkillDiffuser, states: &[EpisodeState], insts: &[&InstructionEmbedding]) -> Result<SkillInputs> {
+    let dev = Device::Cpu;
+    let c = model.cfg.skill_predictor.context;
+    let d = model.cfg.observation.latent_dim();
+    let l = insts.iter().map(|e| e.tokens.dim(0)).collect::<Result<Vec<_>>>()?.into_iter().max().unwrap_or(1);
+    let (mut lang, mut lmask) = (Vec::new(), Vec::new());
+    for e in insts {
+        let n = e.tokens.dim(0)?;
+        lang.push(e.tokens.pad_with_zeros(0, 0, l - n)?);
+        lmask.extend((0..l).map(|i| u32::from(i < n)));
+    }
+    let (mut st, mut smask, mut ts) = (Vec::new(), Vec::new(), Vec::new());
+    for s in states {
+        let pad = c - s.history.len();
+        st.extend(std::iter::repeat_n(0f32, pad * d));
+        smask.extend(std::iter::repeat_n(0u32, pad));
+        ts.extend(std::iter::repeat_n(0u32, pad));
+        for (t, z) in &s.history {
+            st.extend_from_slice(z);
+            smask.push(1);
+            ts.push(u32::try_from(*t).unwrap_or(u32::MAX));
+        }
+    }
+    let b = states.len();
+    Ok(SkillInputs {
+        lang: Tensor::stack(&lang, 0)?,
+        lang_mask: Tensor::from_vec(lmask, (b, l), &dev)?,
+        states: Tensor::from_vec(st, (b, c, d), &dev)?,
+        state_mask: Tensor::from_vec(smask, (b, c), &dev)?,
+        timesteps: Tensor::from_vec(ts, (b, c), &dev)?,
+    })
+}
+
+/// Runs one step for every input (all of one observation kind). See the module docs.
+pub fn plan_step(model: &SkillDiffuser, sampler: Sampler, inputs: Vec<StepInput>) -> Result<(Vec<StepOutput>, StageTimes)> {
+    let mut times = StageTimes::default();
+    if inputs.is_empty() {
+        return Ok((Vec::new(), times));
+    }
+    let (h, d) = (model.cfg.horizon, model.cfg.observation.latent_dim());
+    let dev = Device::Cpu;
+    // 1. encode and normalise the observations
+    let t0 = Instant::now();
+    let raw = model.encoder.encode(&observation_batch(&inputs)?)?;
+    let latents = model.latent_norm.normalize(&raw)?.to_vec2::<f32>()?;
+    times.encode_ns = t0.elapsed().as_nanos() as u64;
+    let mut states: Vec<EpisodeState> = Vec::with_capacity(inputs.len());
+    let mut replan = Vec::new();
+    for (i, inp) in inputs.iter().enumerate() {
+        let mut s = inp.episode.clone();
+        s.history.push_back((s.step, latents[i].clone()));
+        while s.history.len() > model.cfg.skill_predictor.context {
+            s.history.pop_front();
+        }
+        let stale = s.plan.as_ref().is_none_or(|p| s.step - p.made_at >= model.cfg.replan_every as u64);
+        if stale || inp.force_replan {
+            replan.push(i);
+        }
+        states.push(s);
+    }
+    // 2. replan: skills, then plans, for every episode that needs one
+    if !replan.is_empty() {
+        let t1 = Instant::now();
+        let sub: Vec<EpisodeState> = replan.iter().map(|&i| states[i].clone()).collect();
+        let insts: Vec<&InstructionEmbedding> = replan.iter().map(|&i| inputs[i].instruction.as_ref()).collect();
+        let z = model.skill_predictor.forward(&skill_inputs(model, &sub, &insts)?, None)?;
+        let mut scratch = Rng::new(0); // unused: no k-means or dropout outside training
+        let vq = model.vq.forward(&z, false, &mut scratch)?;
+        times.skill_ns = t1.elapsed().as_nanos() as u64;
+        let t2 = Instant::now();
+        let cur: Vec<f32> = replan.iter().flat_map(|&i| latents[i].iter().copied()).collect();
+        let cur = Tensor::from_vec(cur, (replan.len(), d), &dev)?;
+        let mut rngs: Vec<Rng> = replan.iter().map(|&i| states[i].rng.clone()).collect();
+        let plans = {
+            let mut refs: Vec<&mut Rng> = rngs.iter_mut().collect();
+            diffusion::sample(&model.unet, &model.schedule, &model.cfg.diffusion, sampler, &vq.quantized, &cur, h, &mut refs)?
+        };
+        let plans = plans.to_vec3::<f32>()?;
+        for (j, &i) in replan.iter().enumerate() {
+            let s = &mut states[i];
+            s.rng = rngs[j].clone();
+            s.plan = Some(Plan { latents: plans[j].concat(), made_at: s.step, skill: vq.indices[j] });
+        }
+        times.denoise_ns = t2.elapsed().as_nanos() as u64;
+    }
+    // 3. act closed-loop from the observed latent toward the next planned one
+    let t3 = Instant::now();
+    let mut next = Vec::with_capacity(states.len() * d);
+    for s in &states {
+        let p = s.plan.as_ref().expect("every episode has a plan after step 2: this is a bug");
+        let k = ((s.step - p.made_at) as usize + 1).min(h - 1);
+        next.extend_from_slice(&p.latents[k * d..(k + 1) * d]);
+    }
+    let b = states.len();
+    let cur = Tensor::from_vec(latents.concat(), (b, d), &dev)?;
+    let next = Tensor::from_vec(next, (b, d), &dev)?;
+    let actions = model.inverse_dynamics.forward(&cur, &next)?.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+    times.inverse_ns = t3.elapsed().as_nanos() as u64;
+    // 4. un-normalise, clip, advance
+    let (lo, hi) = (&model.cfg.action_low, &model.cfg.action_high);
+    let outputs = states
+        .into_iter()
+        .zip(actions)
+        .zip(&replan_flags(b, &replan))
+        .map(|((mut s, a), &replanned)| {
+            let action: Vec<f32> =
+                model.action_norm.unnormalize_vec(&a).iter().enumerate().map(|(i, v)| v.clamp(lo[i], hi[i])).collect();
+            let p = s.plan.as_ref().expect("planned above: this is a bug");
+            let plan = p.latents.chunks(d).flat_map(|r| model.latent_norm.unnormalize_vec(r)).collect();
+            let skill = p.skill;
+            s.step += 1;
+            StepOutput { episode: s, skill, replanned, plan, action }
+        })
+        .collect();
+    Ok((outputs, times))
+}
+
+fn replan_flags(b: usize, replan: &[usize]) -> Vec<bool> {
+    let mut f = vec![false; b];
+    replan.iter().for_each(|&i| f[i] = true);
+    f
+}

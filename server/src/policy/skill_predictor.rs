@@ -1,0 +1,213 @@
+//! The high-level skill predictor: a small causal transformer over language and state tokens.
+//!
+//! Tokens `[lang₁..lang_L, s_{t−C+1}+τ, …, s_t+τ]` → LayerNorm → GPT-2 blocks (pre-LN, causal,
+//! padding masked) → `ln_f` → head on the last (current) state token → continuous skill z̃.
+//! Unlike the public code, padded language tokens and padded history slots are masked out.
+
+use super::layers::{LayerNorm, dropout};
+use super::rng::Rng;
+use candle_core::{D, DType, Module, Result, Tensor};
+use candle_nn::{Embedding, Linear, VarBuilder};
+use serde::{Deserialize, Serialize};
+
+/// Skill predictor settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SkillPredictorConfig {
+    /// Token width.
+    pub dim: usize,
+    /// Attention heads.
+    pub heads: usize,
+    /// Transformer blocks.
+    pub layers: usize,
+    /// MLP width inside a block.
+    pub mlp_dim: usize,
+    /// Dropout on embeddings, attention and residuals (training only).
+    pub dropout: f64,
+    /// Observation history length C (the current step included).
+    pub context: usize,
+    /// Size of the timestep embedding table; later steps use the last row.
+    pub max_timestep: usize,
+    /// Size of the continuous skill vector z̃ (the codebook projects it to its code size).
+    pub skill_dim: usize,
+}
+
+impl Default for SkillPredictorConfig {
+    fn default() -> Self {
+        Self { dim: 128, heads: 4, layers: 1, mlp_dim: 512, dropout: 0.1, context: 8, max_timestep: 200, skill_dim: 128 }
+    }
+}
+
+/// The inputs of one batch of skill predictions.
+#[derive(Debug)]
+pub struct SkillInputs {
+    /// Language tokens `(B, L, lang_dim)`.
+    pub lang: Tensor,
+    /// 1 for real tokens, 0 for padding, `(B, L)`.
+    pub lang_mask: Tensor,
+    /// Observation latents `(B, C, latent_dim)`, pre-padded.
+    pub states: Tensor,
+    /// 1 for real history slots, 0 for padding, `(B, C)`.
+    pub state_mask: Tensor,
+    /// Episode step of each slot `(B, C)` u32.
+    pub timesteps: Tensor,
+}
+
+#[derive(Debug, Clone)]
+struct Block {
+    ln1: LayerNorm,
+    qkv: Linear,
+    proj: Linear,
+    ln2: LayerNorm,
+    fc: Linear,
+    fc_out: Linear,
+    heads: usize,
+    p: f64,
+}
+
+impl Block {
+    fn new(cfg: &SkillPredictorConfig, vb: VarBuilder) -> Result<Self> {
+        let d = cfg.dim;
+        Ok(Self {
+            ln1: LayerNorm::new(d, 1e-5, vb.pp("ln1"))?,
+            qkv: candle_nn::linear(d, 3 * d, vb.pp("qkv"))?,
+            proj: candle_nn::linear(d, d, vb.pp("proj"))?,
+            ln2: LayerNorm::new(d, 1e-5, vb.pp("ln2"))?,
+            fc: candle_nn::linear(d, cfg.mlp_dim, vb.pp("fc"))?,
+            fc_out: candle_nn::linear(cfg.mlp_dim, d, vb.pp("fc_out"))?,
+            heads: cfg.heads,
+            p: cfg.dropout,
+        })
+    }
+
+    /// `xs (B, S, d)`, additive attention bias `(B, 1, S, S)`.
+    fn forward(&self, xs: &Tensor, bias: &Tensor, rng: Option<&mut Rng>) -> Result<Tensor> {
+        let (b, s, d) = xs.dims3()?;
+        let dh = d / self.heads;
+        let mut rng = rng;
+        let mut drop = |t: Tensor| -> Result<Tensor> {
+            match rng.as_deref_mut() {
+                Some(r) => dropout(&t, self.p, r),
+                None => Ok(t),
+            }
+        };
+        // 1. attention
+        let qkv = self.qkv.forward(&self.ln1.forward(xs)?)?.reshape((b, s, 3, self.heads, dh))?;
+        let q = qkv.narrow(2, 0, 1)?.squeeze(2)?.transpose(1, 2)?.contiguous()?; // (B, h, S, dh)
+        let k = qkv.narrow(2, 1, 1)?.squeeze(2)?.transpose(1, 2)?.contiguous()?;
+        let v = qkv.narrow(2, 2, 1)?.squeeze(2)?.transpose(1, 2)?.contiguous()?;
+        let att = (q.matmul(&k.t()?)? / (dh as f64).sqrt())?.broadcast_add(bias)?;
+        let att = drop(candle_nn::ops::softmax(&att, D::Minus1)?)?;
+        let y = att.matmul(&v)?.transpose(1, 2)?.reshape((b, s, d))?;
+        let xs = (xs + drop(self.proj.forward(&y)?)?)?;
+        // 2. MLP
+        let h = self.fc_out.forward(&self.fc.forward(&self.ln2.forward(&xs)?)?.relu()?)?;
+        &xs + drop(h)?
+    }
+}
+
+/// The skill predictor.
+#[derive(Debug, Clone)]
+pub struct SkillPredictor {
+    embed_lang: Linear,
+    embed_state: Linear,
+    embed_timestep: Embedding,
+    embed_ln: LayerNorm,
+    blocks: Vec<Block>,
+    ln_f: LayerNorm,
+    head: Linear,
+    cfg: SkillPredictorConfig,
+}
+
+impl SkillPredictor {
+    /// Builds it for `lang_dim`-wide language tokens and `latent_dim` observation latents.
+    pub fn new(lang_dim: usize, latent_dim: usize, cfg: &SkillPredictorConfig, vb: VarBuilder) -> Result<Self> {
+        if cfg.dim % cfg.heads != 0 {
+            candle_core::bail!("skill_predictor: dim {} not divisible by heads {}", cfg.dim, cfg.heads);
+        }
+        let blocks = (0..cfg.layers).map(|i| Block::new(cfg, vb.pp(format!("blocks.{i}")))).collect::<Result<_>>()?;
+        Ok(Self {
+            embed_lang: candle_nn::linear(lang_dim, cfg.dim, vb.pp("embed_lang"))?,
+            embed_state: candle_nn::linear(latent_dim, cfg.dim, vb.pp("embed_state"))?,
+            embed_timestep: candle_nn::embedding(cfg.max_timestep, cfg.dim, vb.pp("embed_timestep"))?,
+            embed_ln: LayerNorm::new(cfg.dim, 1e-5, vb.pp("embed_ln"))?,
+            blocks,
+            ln_f: LayerNorm::new(cfg.dim, 1e-5, vb.pp("ln_f"))?,
+            head: candle_nn::linear(cfg.dim, cfg.skill_dim, vb.pp("head"))?,
+            cfg: cfg.clone(),
+        })
+    }
+
+    /// The settings it was built with.
+    pub fn config(&self) -> &SkillPredictorConfig {
+        &self.cfg
+    }
+
+    /// Continuous skills z̃ `(B, skill_dim)`, read at the last state token. Dropout is on when
+    /// `rng` is given (training).
+    pub fn forward(&self, inp: &SkillInputs, mut rng: Option<&mut Rng>) -> Result<Tensor> {
+        let (b, l, _) = inp.lang.dims3()?;
+        let c = inp.states.dim(1)?;
+        let s = l + c;
+        // 1. tokens
+        let ts = inp.timesteps.clamp(0u32, (self.cfg.max_timestep - 1) as u32)?;
+        let lang = self.embed_lang.forward(&inp.lang)?;
+        let states = self.embed_state.forward(&inp.states)?.add(&self.embed_timestep.forward(&ts)?)?;
+        let mut xs = self.embed_ln.forward(&Tensor::cat(&[lang, states], 1)?)?; // (B, S, d)
+        if let Some(r) = rng.as_deref_mut() {
+            xs = dropout(&xs, self.cfg.dropout, r)?;
+        }
+        // 2. causal + padding mask, as an additive bias (B, 1, S, S)
+        let keys = Tensor::cat(&[&inp.lang_mask, &inp.state_mask], 1)?.to_dtype(DType::F32)?; // (B, S)
+        let causal: Vec<f32> = (0..s * s).map(|i| if i % s <= i / s { 1.0 } else { 0.0 }).collect();
+        let causal = Tensor::from_vec(causal, (1, s, s), xs.device())?;
+        let allowed = keys.unsqueeze(1)?.broadcast_mul(&causal)?; // (B, S, S)
+        let bias = ((allowed - 1.0)? * 1e9)?.unsqueeze(1)?;
+        // 3. blocks
+        for block in &self.blocks {
+            xs = block.forward(&xs, &bias, rng.as_deref_mut())?;
+        }
+        // 4. read the current step
+        let last = self.ln_f.forward(&xs.narrow(1, s - 1, 1)?.squeeze(1)?)?;
+        let _ = b;
+        self.head.forward(&last)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::policy::params::ParamStore;
+    use candle_core::Device;
+
+    fn inputs(l: usize, pad_lang: usize) -> Result<SkillInputs> {
+        let dev = Device::Cpu;
+        let mut rng = Rng::new(1);
+        let lang = Tensor::from_vec(rng.normal_vec(l * 6), (1, l, 6), &dev)?;
+        let mask: Vec<u32> = (0..l).map(|i| u32::from(i < l - pad_lang)).collect();
+        Ok(SkillInputs {
+            lang,
+            lang_mask: Tensor::from_vec(mask, (1, l), &dev)?,
+            states: Tensor::from_vec(rng.normal_vec(3 * 4), (1, 3, 4), &dev)?,
+            state_mask: Tensor::new(&[[0u32, 1, 1]], &dev)?,
+            timesteps: Tensor::new(&[[0u32, 0, 1]], &dev)?,
+        })
+    }
+
+    #[test]
+    fn padding_is_masked_out() -> Result<()> {
+        let store = ParamStore::new(0);
+        let cfg = SkillPredictorConfig { dim: 16, heads: 4, mlp_dim: 32, context: 3, ..Default::default() };
+        let sp = SkillPredictor::new(6, 4, &cfg, store.var_builder())?;
+        let a = inputs(5, 0)?;
+        // The same tokens with two garbage padding tokens inserted before the states.
+        let mut b = inputs(5, 0)?;
+        let garbage = Tensor::ones((1, 2, 6), DType::F32, &Device::Cpu)?;
+        b.lang = Tensor::cat(&[&b.lang, &garbage], 1)?;
+        b.lang_mask = Tensor::cat(&[&b.lang_mask, &Tensor::zeros((1, 2), DType::U32, &Device::Cpu)?], 1)?;
+        let (za, zb) = (sp.forward(&a, None)?, sp.forward(&b, None)?);
+        let diff = (za - zb)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(diff < 1e-5, "{diff}");
+        Ok(())
+    }
+}

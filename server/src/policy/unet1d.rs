@@ -1,0 +1,271 @@
+//! The temporal U-Net ε-model of Diffuser / Decision Diffuser, conditioned on the skill.
+//!
+//! `x (B, H, D)`, diffusion step `t (B,)`, skill `z (B, skill_dim)` and a per-sample condition
+//! mask `(B, 1)` → `ε̂ (B, H, D)`. The skill goes through Λ (the condition MLP); its output is
+//! multiplied by the mask (0 = the null condition of classifier-free guidance) and concatenated
+//! with the time embedding; every residual block adds a projection of that embedding.
+//! Departure from the paper: upsampling is nearest-neighbour ×2 + Conv1d(k3) instead of
+//! ConvTranspose1d(k4, s2), which has no backward in candle.
+
+use super::layers::{Mlp2, mish};
+use candle_core::{D, DType, Module, Result, Tensor};
+use candle_nn::{Conv1d, Conv1dConfig, GroupNorm, Linear, VarBuilder};
+use serde::{Deserialize, Serialize};
+
+/// U-Net settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct UNetConfig {
+    /// Base channel count (also the size of the time and skill embeddings).
+    pub dim: usize,
+    /// Channel multiplier per resolution level.
+    pub dim_mults: Vec<usize>,
+    /// Convolution kernel size (odd).
+    pub kernel_size: usize,
+    /// GroupNorm groups.
+    pub groups: usize,
+}
+
+impl Default for UNetConfig {
+    fn default() -> Self {
+        Self { dim: 128, dim_mults: vec![1, 4, 8], kernel_size: 5, groups: 8 }
+    }
+}
+
+impl UNetConfig {
+    /// Checks what the network's shape needs.
+    pub fn validate(&self, horizon: usize) -> Result<()> {
+        let down = 1usize << self.dim_mults.len().saturating_sub(1);
+        if self.dim_mults.is_empty() || horizon % down != 0 {
+            candle_core::bail!("unet: horizon {horizon} must be divisible by 2^(levels-1) = {down}");
+        }
+        if self.kernel_size % 2 == 0 {
+            candle_core::bail!("unet: kernel_size must be odd, got {}", self.kernel_size);
+        }
+        if self.dim_mults.iter().any(|m| (self.dim * m) % self.groups != 0) || self.dim % 2 != 0 {
+            candle_core::bail!("unet: every channel count dim·mult must be divisible by groups {}", self.groups);
+        }
+        Ok(())
+    }
+}
+
+/// Conv1d with explicit zero padding: candle's backward is far faster with `padding: 0`.
+#[derive(Debug, Clone)]
+struct PaddedConv {
+    conv: Conv1d,
+    pad_left: usize,
+    pad_right: usize,
+}
+
+impl PaddedConv {
+    fn new(c_in: usize, c_out: usize, k: usize, stride: usize, pads: (usize, usize), vb: VarBuilder) -> Result<Self> {
+        let cfg = Conv1dConfig { stride, ..Default::default() };
+        Ok(Self { conv: candle_nn::conv1d(c_in, c_out, k, cfg, vb)?, pad_left: pads.0, pad_right: pads.1 })
+    }
+}
+
+impl Module for PaddedConv {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        if self.pad_left + self.pad_right == 0 {
+            return self.conv.forward(xs);
+        }
+        self.conv.forward(&xs.pad_with_zeros(2, self.pad_left, self.pad_right)?)
+    }
+}
+
+/// Conv1d → GroupNorm → Mish.
+#[derive(Debug, Clone)]
+struct ConvBlock {
+    conv: PaddedConv,
+    norm: GroupNorm,
+}
+
+impl ConvBlock {
+    fn new(c_in: usize, c_out: usize, cfg: &UNetConfig, vb: VarBuilder) -> Result<Self> {
+        let p = cfg.kernel_size / 2;
+        Ok(Self {
+            conv: PaddedConv::new(c_in, c_out, cfg.kernel_size, 1, (p, p), vb.pp("conv"))?,
+            norm: candle_nn::group_norm(cfg.groups, c_out, 1e-5, vb.pp("norm"))?,
+        })
+    }
+}
+
+impl Module for ConvBlock {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        mish(&self.norm.forward(&self.conv.forward(xs)?)?)
+    }
+}
+
+/// `out = block2(block1(x) + W·mish(emb)) + residual(x)`.
+#[derive(Debug, Clone)]
+struct ResidualBlock {
+    block1: ConvBlock,
+    block2: ConvBlock,
+    emb_proj: Linear,
+    residual: Option<PaddedConv>,
+}
+
+impl ResidualBlock {
+    fn new(c_in: usize, c_out: usize, emb_dim: usize, cfg: &UNetConfig, vb: VarBuilder) -> Result<Self> {
+        let residual =
+            if c_in != c_out { Some(PaddedConv::new(c_in, c_out, 1, 1, (0, 0), vb.pp("residual"))?) } else { None };
+        Ok(Self {
+            block1: ConvBlock::new(c_in, c_out, cfg, vb.pp("block1"))?,
+            block2: ConvBlock::new(c_out, c_out, cfg, vb.pp("block2"))?,
+            emb_proj: candle_nn::linear(emb_dim, c_out, vb.pp("emb_proj"))?,
+            residual,
+        })
+    }
+
+    /// `xs (B, C_in, L)`, `emb (B, E)` → `(B, C_out, L)`.
+    fn forward(&self, xs: &Tensor, emb: &Tensor) -> Result<Tensor> {
+        let e = self.emb_proj.forward(&mish(emb)?)?.unsqueeze(2)?; // (B, C_out, 1)
+        let h = self.block2.forward(&self.block1.forward(xs)?.broadcast_add(&e)?)?;
+        let r = match &self.residual {
+            Some(conv) => conv.forward(xs)?,
+            None => xs.clone(),
+        };
+        h + r
+    }
+}
+
+/// Sinusoidal embedding of the diffusion step: `[sin(t·fᵢ), cos(t·fᵢ)]`, `fᵢ = e^{−i·ln(10⁴)/(half−1)}`.
+pub fn sinusoidal_embedding(t: &Tensor, dim: usize) -> Result<Tensor> {
+    let half = dim / 2;
+    let scale = (10_000f64).ln() / (half as f64 - 1.0).max(1.0);
+    let freqs: Vec<f32> = (0..half).map(|i| (-(i as f64) * scale).exp() as f32).collect();
+    let freqs = Tensor::new(freqs.as_slice(), t.device())?.unsqueeze(0)?; // (1, half)
+    let args = t.to_dtype(DType::F32)?.unsqueeze(1)?.broadcast_mul(&freqs)?; // (B, half)
+    Tensor::cat(&[args.sin()?, args.cos()?], D::Minus1)
+}
+
+/// One resolution level of the down path.
+#[derive(Debug, Clone)]
+struct DownLevel {
+    res1: ResidualBlock,
+    res2: ResidualBlock,
+    down: Option<PaddedConv>,
+}
+
+/// One resolution level of the up path.
+#[derive(Debug, Clone)]
+struct UpLevel {
+    res1: ResidualBlock,
+    res2: ResidualBlock,
+    up: Option<PaddedConv>,
+}
+
+/// The ε-model.
+#[derive(Debug, Clone)]
+pub struct TemporalUnet {
+    time_mlp: Mlp2,
+    cond_mlp: Mlp2,
+    downs: Vec<DownLevel>,
+    mid1: ResidualBlock,
+    mid2: ResidualBlock,
+    ups: Vec<UpLevel>,
+    final_block: ConvBlock,
+    final_conv: PaddedConv,
+    dim: usize,
+}
+
+impl TemporalUnet {
+    /// A U-Net over `transition_dim`-channel sequences, conditioned on `cond_dim` skills.
+    pub fn new(transition_dim: usize, cond_dim: usize, cfg: &UNetConfig, vb: VarBuilder) -> Result<Self> {
+        let dim = cfg.dim;
+        let emb_dim = 2 * dim;
+        let mut chans = vec![transition_dim];
+        chans.extend(cfg.dim_mults.iter().map(|m| dim * m));
+        let pairs: Vec<(usize, usize)> = chans.windows(2).map(|w| (w[0], w[1])).collect();
+        let n = pairs.len();
+        let mut downs = Vec::with_capacity(n);
+        for (i, &(c_in, c_out)) in pairs.iter().enumerate() {
+            let vb = vb.pp(format!("downs.{i}"));
+            downs.push(DownLevel {
+                res1: ResidualBlock::new(c_in, c_out, emb_dim, cfg, vb.pp("res1"))?,
+                res2: ResidualBlock::new(c_out, c_out, emb_dim, cfg, vb.pp("res2"))?,
+                // k3 s2 with left pad 1: identical to padding 1 on both sides for even lengths.
+                down: if i + 1 < n { Some(PaddedConv::new(c_out, c_out, 3, 2, (1, 0), vb.pp("down"))?) } else { None },
+            });
+        }
+        let mid = chans[n];
+        let mut ups = Vec::with_capacity(n - 1);
+        for (i, &(c_in, c_out)) in pairs[1..].iter().rev().enumerate() {
+            let vb = vb.pp(format!("ups.{i}"));
+            ups.push(UpLevel {
+                res1: ResidualBlock::new(c_out * 2, c_in, emb_dim, cfg, vb.pp("res1"))?,
+                res2: ResidualBlock::new(c_in, c_in, emb_dim, cfg, vb.pp("res2"))?,
+                up: Some(PaddedConv::new(c_in, c_in, 3, 1, (1, 1), vb.pp("up"))?),
+            });
+        }
+        Ok(Self {
+            time_mlp: Mlp2::new(dim, dim * 4, dim, vb.pp("time_mlp"))?,
+            cond_mlp: Mlp2::new(cond_dim, dim * 4, dim, vb.pp("cond_mlp"))?,
+            downs,
+            mid1: ResidualBlock::new(mid, mid, emb_dim, cfg, vb.pp("mid1"))?,
+            mid2: ResidualBlock::new(mid, mid, emb_dim, cfg, vb.pp("mid2"))?,
+            ups,
+            final_block: ConvBlock::new(chans[1], chans[1], cfg, vb.pp("final_block"))?,
+            final_conv: PaddedConv::new(chans[1], transition_dim, 1, 1, (0, 0), vb.pp("final_conv"))?,
+            dim,
+        })
+    }
+
+    /// `x (B, H, D)`, `t (B,)` u32 step indices, `cond (B, cond_dim)`, `cond_mask (B, 1)` → `(B, H, D)`.
+    pub fn forward(&self, x: &Tensor, t: &Tensor, cond: &Tensor, cond_mask: &Tensor) -> Result<Tensor> {
+        // 1. embeddings: time ⊕ masked Λ(z)
+        let t_emb = self.time_mlp.forward(&sinusoidal_embedding(t, self.dim)?)?;
+        let c_emb = self.cond_mlp.forward(cond)?.broadcast_mul(cond_mask)?;
+        let emb = Tensor::cat(&[t_emb, c_emb], D::Minus1)?; // (B, 2·dim)
+        // 2. down path, keeping skips
+        let mut h = x.transpose(1, 2)?.contiguous()?; // (B, D, H)
+        let mut skips = Vec::with_capacity(self.downs.len());
+        for level in &self.downs {
+            h = level.res2.forward(&level.res1.forward(&h, &emb)?, &emb)?;
+            skips.push(h.clone());
+            if let Some(down) = &level.down {
+                h = down.forward(&h)?;
+            }
+        }
+        // 3. middle
+        h = self.mid2.forward(&self.mid1.forward(&h, &emb)?, &emb)?;
+        // 4. up path (the finest skip is unused, as in Diffuser)
+        for level in &self.ups {
+            let skip = skips.pop().expect("one skip per level: this is a bug");
+            h = Tensor::cat(&[&h, &skip], 1)?;
+            h = level.res2.forward(&level.res1.forward(&h, &emb)?, &emb)?;
+            if let Some(up) = &level.up {
+                let l = h.dim(2)?;
+                h = up.forward(&h.upsample_nearest1d(2 * l)?)?;
+            }
+        }
+        // 5. output
+        let out = self.final_conv.forward(&self.final_block.forward(&h)?)?;
+        out.transpose(1, 2)?.contiguous()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::policy::params::ParamStore;
+    use candle_core::Device;
+
+    #[test]
+    fn shapes_and_parameter_count_of_the_paper_network() -> Result<()> {
+        let store = ParamStore::new(0);
+        let cfg = UNetConfig::default();
+        cfg.validate(8)?;
+        let unet = TemporalUnet::new(128, 128, &cfg, store.var_builder())?;
+        let x = Tensor::zeros((2, 8, 128), DType::F32, &Device::Cpu)?;
+        let t = Tensor::new(&[0u32, 199], &Device::Cpu)?;
+        let z = Tensor::zeros((2, 128), DType::F32, &Device::Cpu)?;
+        let m = Tensor::ones((2, 1), DType::F32, &Device::Cpu)?;
+        assert_eq!(unet.forward(&x, &t, &z, &m)?.dims(), &[2, 8, 128]);
+        // The paper's U-Net has 59.82 M parameters with ConvTranspose1d(k4); ours uses k3 convs.
+        let n = store.count(&[""]);
+        assert!((55_000_000..62_000_000).contains(&n), "{n}");
+        assert!(UNetConfig::default().validate(6).is_err());
+        Ok(())
+    }
+}
