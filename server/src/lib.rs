@@ -8,3 +8,9 @@
 pub mod bench;
 pub mod policy;
 pub mod train;
+
+/// Every binary that links this crate (the CLI, the tests) allocates with mimalloc: glibc's
+/// malloc hands freed tensor buffers back to the kernel and page-faults them in again on the
+/// next op, which made training spend most of its time in the kernel.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;

@@ -62,13 +62,20 @@ pub fn weights_path(dir: &Path) -> PathBuf {
 /// Reads and checks `config.json`.
 pub fn read_config(dir: &Path) -> anyhow::Result<CheckpointConfig> {
     let path = config_path(dir);
-    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    let cfg: CheckpointConfig =
-        serde_json::from_str(&text).with_context(|| format!("{} is not a valid checkpoint config", path.display()))?;
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let cfg: CheckpointConfig = serde_json::from_str(&text)
+        .with_context(|| format!("{} is not a valid checkpoint config", path.display()))?;
     if cfg.format_version != FORMAT_VERSION {
-        bail!("{}: format_version {} (this build reads {FORMAT_VERSION})", path.display(), cfg.format_version);
+        bail!(
+            "{}: format_version {} (this build reads {FORMAT_VERSION})",
+            path.display(),
+            cfg.format_version
+        );
     }
-    cfg.model.validate().with_context(|| format!("{}", path.display()))?;
+    cfg.model
+        .validate()
+        .with_context(|| format!("{}", path.display()))?;
     Ok(cfg)
 }
 
@@ -98,13 +105,22 @@ pub fn load(dir: &Path) -> anyhow::Result<LoadedModel> {
     let store = ParamStore::new(0);
     let model = SkillDiffuser::new(store.var_builder(), &config.model, UnetWeights::Ema)?;
     let weights = weights_path(dir);
-    store.load(&weights, &["unet."]).context("loading the checkpoint weights")?;
+    store
+        .load(&weights, &["unet."])
+        .context("loading the checkpoint weights")?;
     let bytes = std::fs::read(&weights)?;
     let sha256 = super::language::hex(&Sha256::digest(&bytes));
     // Rebuild so the modules that cache values at construction (normalisers) see the loaded ones.
     let model = SkillDiffuser::new(store.var_builder(), &model.cfg, UnetWeights::Ema)?;
     if !model.vq.is_initialized()? {
-        bail!("{}: the codebook was never initialised (a checkpoint saved before training?)", weights.display());
+        bail!(
+            "{}: the codebook was never initialised (a checkpoint saved before training?)",
+            weights.display()
+        );
     }
-    Ok(LoadedModel { model, config, sha256 })
+    Ok(LoadedModel {
+        model,
+        config,
+        sha256,
+    })
 }

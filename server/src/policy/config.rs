@@ -20,7 +20,10 @@ pub struct LanguageConfig {
 
 impl Default for LanguageConfig {
     fn default() -> Self {
-        Self { hidden_size: 384, max_tokens: 64 }
+        Self {
+            hidden_size: 384,
+            max_tokens: 64,
+        }
     }
 }
 
@@ -78,7 +81,11 @@ impl ModelConfig {
     /// Checks the settings fit together, naming the first field that does not.
     pub fn validate(&self) -> anyhow::Result<()> {
         use anyhow::ensure;
-        ensure!(self.horizon >= 2, "model.horizon must be at least 2, got {}", self.horizon);
+        ensure!(
+            self.horizon >= 2,
+            "model.horizon must be at least 2, got {}",
+            self.horizon
+        );
         ensure!(
             (1..self.horizon).contains(&self.replan_every),
             "model.replan_every must be in 1..={} (horizon − 1), got {}",
@@ -92,19 +99,39 @@ impl ModelConfig {
             self.action_dim
         );
         ensure!(
-            self.action_low.iter().zip(&self.action_high).all(|(l, h)| l < h),
+            self.action_low
+                .iter()
+                .zip(&self.action_high)
+                .all(|(l, h)| l < h),
             "model.action_low must be below model.action_high"
         );
-        ensure!(self.observation.latent_dim() > 0, "model.observation has no dimensions");
-        ensure!(self.skill_predictor.context >= 1, "model.skill_predictor.context must be at least 1");
-        ensure!(self.skill_predictor.max_timestep >= 1, "model.skill_predictor.max_timestep must be at least 1");
-        ensure!(self.vq.num_codes >= 1, "model.vq.num_codes must be at least 1");
-        ensure!(self.diffusion.schedule.timesteps >= 1, "model.diffusion.schedule.timesteps must be at least 1");
+        ensure!(
+            self.observation.latent_dim() > 0,
+            "model.observation has no dimensions"
+        );
+        ensure!(
+            self.skill_predictor.context >= 1,
+            "model.skill_predictor.context must be at least 1"
+        );
+        ensure!(
+            self.skill_predictor.max_timestep >= 1,
+            "model.skill_predictor.max_timestep must be at least 1"
+        );
+        ensure!(
+            self.vq.num_codes >= 1,
+            "model.vq.num_codes must be at least 1"
+        );
+        ensure!(
+            self.diffusion.schedule.timesteps >= 1,
+            "model.diffusion.schedule.timesteps must be at least 1"
+        );
         ensure!(
             (0.0..1.0).contains(&self.diffusion.condition_dropout),
             "model.diffusion.condition_dropout must be in [0, 1)"
         );
-        self.unet.validate(self.horizon).map_err(|e| anyhow::anyhow!("model.{e}"))?;
+        self.unet
+            .validate(self.horizon)
+            .map_err(|e| anyhow::anyhow!("model.{e}"))?;
         Ok(())
     }
 }

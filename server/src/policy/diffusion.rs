@@ -93,28 +93,55 @@ pub fn training_loss(
     let steps: Vec<usize> = (0..b).map(|_| rng.below(schedule.len())).collect();
     let noise = Tensor::from_vec(rng.normal_vec(b * h * d), (b, h, d), &Device::Cpu)?;
     let a = coef(steps.iter().map(|&i| schedule.alphas_cumprod[i].sqrt()))?;
-    let s = coef(steps.iter().map(|&i| (1.0 - schedule.alphas_cumprod[i]).sqrt()))?;
+    let s = coef(
+        steps
+            .iter()
+            .map(|&i| (1.0 - schedule.alphas_cumprod[i]).sqrt()),
+    )?;
     let xt = (x0.broadcast_mul(&a)? + noise.broadcast_mul(&s)?)?;
     let xt = inpaint(&xt, &x0.narrow(1, 0, 1)?.squeeze(1)?)?;
-    let t = Tensor::new(steps.iter().map(|&i| i as u32).collect::<Vec<_>>().as_slice(), &Device::Cpu)?;
+    let t = Tensor::new(
+        steps
+            .iter()
+            .map(|&i| i as u32)
+            .collect::<Vec<_>>()
+            .as_slice(),
+        &Device::Cpu,
+    )?;
     let mask = keep_mask(b, cfg.condition_dropout, rng, &Device::Cpu)?;
     let eps = unet.forward(&xt, &t, cond, &mask)?;
-    (eps.narrow(1, 1, h - 1)? - noise.narrow(1, 1, h - 1)?)?.sqr()?.mean_all()
+    (eps.narrow(1, 1, h - 1)? - noise.narrow(1, 1, h - 1)?)?
+        .sqr()?
+        .mean_all()
 }
 
 /// ε̂ with classifier-free guidance, both passes in one forward of batch 2B.
-fn guided_eps(unet: &TemporalUnet, cfg: &DiffusionConfig, x: &Tensor, i: usize, cond: &Tensor) -> Result<Tensor> {
+fn guided_eps(
+    unet: &TemporalUnet,
+    cfg: &DiffusionConfig,
+    x: &Tensor,
+    i: usize,
+    cond: &Tensor,
+) -> Result<Tensor> {
     let b = x.dim(0)?;
     let w = cfg.guidance_weight;
     if w == 1.0 {
         let t = Tensor::full(i as u32, b, &Device::Cpu)?;
-        return unet.forward(x, &t, cond, &Tensor::ones((b, 1), DType::F32, &Device::Cpu)?);
+        return unet.forward(
+            x,
+            &t,
+            cond,
+            &Tensor::ones((b, 1), DType::F32, &Device::Cpu)?,
+        );
     }
     let x2 = Tensor::cat(&[x, x], 0)?;
     let t = Tensor::full(i as u32, 2 * b, &Device::Cpu)?;
     let c2 = Tensor::cat(&[cond, cond], 0)?;
     let m = Tensor::cat(
-        &[Tensor::ones((b, 1), DType::F32, &Device::Cpu)?, Tensor::zeros((b, 1), DType::F32, &Device::Cpu)?],
+        &[
+            Tensor::ones((b, 1), DType::F32, &Device::Cpu)?,
+            Tensor::zeros((b, 1), DType::F32, &Device::Cpu)?,
+        ],
         0,
     )?;
     let eps = unet.forward(&x2, &t, &c2, &m)?;
@@ -148,14 +175,21 @@ pub fn sample(
     let d = current.dim(1)?;
     let temp = cfg.noise_temperature;
     let mut x = inpaint(&noise(rngs, horizon, d, temp)?, current)?;
-    let clip = |x0: Tensor| if cfg.clip_denoised { x0.clamp(-1f32, 1f32) } else { Ok(x0) };
+    let clip = |x0: Tensor| {
+        if cfg.clip_denoised {
+            x0.clamp(-1f32, 1f32)
+        } else {
+            Ok(x0)
+        }
+    };
     match sampler {
         Sampler::Ddpm => {
             for i in (0..schedule.len()).rev() {
                 let eps = guided_eps(unet, cfg, &x, i, cond)?;
                 let ab = schedule.alphas_cumprod[i];
                 let x0 = clip(((&x * (1.0 / ab).sqrt())? - (eps * (1.0 / ab - 1.0).sqrt())?)?)?;
-                let mean = ((x0 * schedule.posterior_mean_coef1[i])? + (&x * schedule.posterior_mean_coef2[i])?)?;
+                let mean = ((x0 * schedule.posterior_mean_coef1[i])?
+                    + (&x * schedule.posterior_mean_coef2[i])?)?;
                 x = if i > 0 {
                     let std = (0.5 * schedule.posterior_log_variance[i]).exp();
                     (mean + noise(rngs, horizon, d, temp * std)?)?
@@ -194,9 +228,19 @@ mod tests {
 
     fn tiny() -> Result<(TemporalUnet, Schedule, DiffusionConfig)> {
         let store = ParamStore::new(0);
-        let ucfg = UNetConfig { dim: 16, dim_mults: vec![1, 2], ..Default::default() };
+        let ucfg = UNetConfig {
+            dim: 16,
+            dim_mults: vec![1, 2],
+            ..Default::default()
+        };
         let unet = TemporalUnet::new(3, 4, &ucfg, store.var_builder())?;
-        let cfg = DiffusionConfig { schedule: ScheduleConfig { timesteps: 20, ..Default::default() }, ..Default::default() };
+        let cfg = DiffusionConfig {
+            schedule: ScheduleConfig {
+                timesteps: 20,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
         Ok((unet, Schedule::new(&cfg.schedule), cfg))
     }
 
@@ -208,12 +252,26 @@ mod tests {
         for sampler in [Sampler::Ddpm, Sampler::Ddim { steps: 5 }] {
             let run = |seed: u64| -> Result<Vec<Vec<Vec<f32>>>> {
                 let (mut a, mut b) = (Rng::new(seed), Rng::new(seed + 1));
-                sample(&unet, &sched, &cfg, sampler, &cond, &cur, 4, &mut [&mut a, &mut b])?.to_vec3()
+                sample(
+                    &unet,
+                    &sched,
+                    &cfg,
+                    sampler,
+                    &cond,
+                    &cur,
+                    4,
+                    &mut [&mut a, &mut b],
+                )?
+                .to_vec3()
             };
             let (x, y, z) = (run(1)?, run(1)?, run(5)?);
             assert_eq!(x, y, "{sampler:?} same seed");
             assert_ne!(x, z, "{sampler:?} other seed");
-            assert_eq!(x[1][0], vec![-0.5, 0.0, 0.5], "index 0 is the current latent");
+            assert_eq!(
+                x[1][0],
+                vec![-0.5, 0.0, 0.5],
+                "index 0 is the current latent"
+            );
         }
         Ok(())
     }

@@ -21,7 +21,10 @@ pub struct InverseDynamicsConfig {
 
 impl Default for InverseDynamicsConfig {
     fn default() -> Self {
-        Self { hidden_dim: 256, layers: 2 }
+        Self {
+            hidden_dim: 256,
+            layers: 2,
+        }
     }
 }
 
@@ -33,7 +36,12 @@ pub struct InverseDynamics {
 
 impl InverseDynamics {
     /// Ψ for `latent_dim` latents and `action_dim` actions.
-    pub fn new(latent_dim: usize, action_dim: usize, cfg: &InverseDynamicsConfig, vb: VarBuilder) -> Result<Self> {
+    pub fn new(
+        latent_dim: usize,
+        action_dim: usize,
+        cfg: &InverseDynamicsConfig,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let mut dims = vec![2 * latent_dim];
         dims.extend(std::iter::repeat_n(cfg.hidden_dim, cfg.layers));
         dims.push(action_dim);

@@ -22,10 +22,14 @@ pub const ENCODER_NAME: &str = "all-MiniLM-L6-v2";
 /// `$SKILLDIFFUSER_HOME/encoders/all-MiniLM-L6-v2`, `SKILLDIFFUSER_HOME` defaulting to
 /// `~/.local/share/skilldiffuser`.
 pub fn default_dir() -> PathBuf {
-    let home = std::env::var_os("SKILLDIFFUSER_HOME").map(PathBuf::from).unwrap_or_else(|| {
-        let h = std::env::var_os("HOME").map(PathBuf::from).unwrap_or_else(|| PathBuf::from("."));
-        h.join(".local/share/skilldiffuser")
-    });
+    let home = std::env::var_os("SKILLDIFFUSER_HOME")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| {
+            let h = std::env::var_os("HOME")
+                .map(PathBuf::from)
+                .unwrap_or_else(|| PathBuf::from("."));
+            h.join(".local/share/skilldiffuser")
+        });
     home.join("encoders").join(ENCODER_NAME)
 }
 
@@ -62,9 +66,12 @@ impl LanguageEncoder {
                 dir.display()
             );
         }
-        let cfg_text = std::fs::read_to_string(dir.join("config.json")).context("reading encoder config.json")?;
-        let cfg: BertConfig = serde_json::from_str(&cfg_text).context("parsing encoder config.json")?;
-        let bytes = std::fs::read(&weights).with_context(|| format!("reading {}", weights.display()))?;
+        let cfg_text = std::fs::read_to_string(dir.join("config.json"))
+            .context("reading encoder config.json")?;
+        let cfg: BertConfig =
+            serde_json::from_str(&cfg_text).context("parsing encoder config.json")?;
+        let bytes =
+            std::fs::read(&weights).with_context(|| format!("reading {}", weights.display()))?;
         let sha256 = hex(&Sha256::digest(&bytes));
         let vb = candle_nn::VarBuilder::from_buffered_safetensors(bytes, DType::F32, &Device::Cpu)
             .context("loading encoder weights")?;
@@ -73,9 +80,19 @@ impl LanguageEncoder {
             .map_err(|e| anyhow::anyhow!("loading tokenizer.json: {e}"))?;
         tokenizer.with_padding(None);
         tokenizer
-            .with_truncation(Some(TruncationParams { max_length: max_tokens, ..Default::default() }))
+            .with_truncation(Some(TruncationParams {
+                max_length: max_tokens,
+                ..Default::default()
+            }))
             .map_err(|e| anyhow::anyhow!("configuring truncation: {e}"))?;
-        Ok(Self { model, tokenizer, hidden: cfg.hidden_size, max_tokens, sha256, cache: Mutex::default() })
+        Ok(Self {
+            model,
+            tokenizer,
+            hidden: cfg.hidden_size,
+            max_tokens,
+            sha256,
+            cache: Mutex::default(),
+        })
     }
 
     /// Width of a token (384).
@@ -95,16 +112,32 @@ impl LanguageEncoder {
 
     /// Number of tokens `text` encodes to (before truncation).
     pub fn token_count(&self, text: &str) -> anyhow::Result<usize> {
-        let enc = self.tokenizer.encode(text, true).map_err(|e| anyhow::anyhow!("tokenizing: {e}"))?;
-        Ok(enc.get_ids().len() + enc.get_overflowing().iter().map(|o| o.get_ids().len()).sum::<usize>())
+        let enc = self
+            .tokenizer
+            .encode(text, true)
+            .map_err(|e| anyhow::anyhow!("tokenizing: {e}"))?;
+        Ok(enc.get_ids().len()
+            + enc
+                .get_overflowing()
+                .iter()
+                .map(|o| o.get_ids().len())
+                .sum::<usize>())
     }
 
     /// Encodes `text`, from the cache when it was seen before.
     pub fn encode(&self, text: &str) -> anyhow::Result<Arc<InstructionEmbedding>> {
-        if let Some(e) = self.cache.lock().expect("encoder cache poisoned: this is a bug").get(text) {
+        if let Some(e) = self
+            .cache
+            .lock()
+            .expect("encoder cache poisoned: this is a bug")
+            .get(text)
+        {
             return Ok(e.clone());
         }
-        let enc = self.tokenizer.encode(text, true).map_err(|e| anyhow::anyhow!("tokenizing: {e}"))?;
+        let enc = self
+            .tokenizer
+            .encode(text, true)
+            .map_err(|e| anyhow::anyhow!("tokenizing: {e}"))?;
         let ids = Tensor::new(enc.get_ids(), &Device::Cpu)?.unsqueeze(0)?;
         let types = ids.zeros_like()?;
         let mask = ids.ones_like()?;
@@ -112,8 +145,14 @@ impl LanguageEncoder {
         let mean = out.mean(0)?;
         let norm = mean.sqr()?.sum_all()?.sqrt()?;
         let pooled = mean.broadcast_div(&norm)?.to_vec1::<f32>()?;
-        let emb = Arc::new(InstructionEmbedding { tokens: out, pooled });
-        let mut cache = self.cache.lock().expect("encoder cache poisoned: this is a bug");
+        let emb = Arc::new(InstructionEmbedding {
+            tokens: out,
+            pooled,
+        });
+        let mut cache = self
+            .cache
+            .lock()
+            .expect("encoder cache poisoned: this is a bug");
         if cache.len() >= CACHE_LIMIT {
             cache.clear();
         }

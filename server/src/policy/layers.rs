@@ -48,14 +48,17 @@ pub fn dropout(xs: &Tensor, p: f64, rng: &mut Rng) -> Result<Tensor> {
         return Ok(xs.clone());
     }
     let scale = (1.0 / (1.0 - p)) as f32;
-    let mask: Vec<f32> =
-        (0..xs.elem_count()).map(|_| if rng.uniform() < p { 0.0 } else { scale }).collect();
+    let mask: Vec<f32> = (0..xs.elem_count())
+        .map(|_| if rng.uniform() < p { 0.0 } else { scale })
+        .collect();
     xs * Tensor::from_vec(mask, xs.shape(), xs.device())?
 }
 
 /// A per-sample 0/1 mask of shape `(n, 1)` that keeps each row with probability `1 - p`.
 pub fn keep_mask(n: usize, p: f64, rng: &mut Rng, dev: &candle_core::Device) -> Result<Tensor> {
-    let m: Vec<f32> = (0..n).map(|_| if rng.uniform() < p { 0.0 } else { 1.0 }).collect();
+    let m: Vec<f32> = (0..n)
+        .map(|_| if rng.uniform() < p { 0.0 } else { 1.0 })
+        .collect();
     Tensor::from_vec(m, (n, 1), dev)
 }
 
@@ -106,7 +109,12 @@ mod tests {
         let y = mish(x.as_tensor())?;
         let v = y.to_vec1::<f32>()?;
         assert!((v[3] - 0.865_098).abs() < 1e-5 && (v[5] - 1000.0).abs() < 1e-3);
-        let g = y.sum_all()?.backward()?.get(x.as_tensor()).unwrap().to_vec1::<f32>()?;
+        let g = y
+            .sum_all()?
+            .backward()?
+            .get(x.as_tensor())
+            .unwrap()
+            .to_vec1::<f32>()?;
         assert!(g.iter().all(|g| g.is_finite()), "{g:?}");
         assert!((g[4] - 1.0).abs() < 1e-4);
         Ok(())

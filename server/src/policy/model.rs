@@ -71,7 +71,12 @@ impl SkillDiffuser {
             )?,
             vq: VectorQuantizer::new(s, &cfg.vq, vb.pp("vq"))?,
             unet: TemporalUnet::new(d, s, &cfg.unet, vb.pp(unet.prefix()))?,
-            inverse_dynamics: InverseDynamics::new(d, cfg.action_dim, &cfg.inverse_dynamics, vb.pp("inverse_dynamics"))?,
+            inverse_dynamics: InverseDynamics::new(
+                d,
+                cfg.action_dim,
+                &cfg.inverse_dynamics,
+                vb.pp("inverse_dynamics"),
+            )?,
             latent_norm: LimitsNormalizer::new(d, vb.pp("normalizer.latent"))?,
             action_norm: LimitsNormalizer::new(cfg.action_dim, vb.pp("normalizer.action"))?,
             schedule: Schedule::new(&cfg.diffusion.schedule),

@@ -27,7 +27,10 @@ impl LimitsNormalizer {
     }
 
     /// Statistics from rows of data, widening constant dimensions to ±1 around their value.
-    pub fn stats(rows: impl Iterator<Item = impl AsRef<[f32]>>, dim: usize) -> (Vec<f32>, Vec<f32>) {
+    pub fn stats(
+        rows: impl Iterator<Item = impl AsRef<[f32]>>,
+        dim: usize,
+    ) -> (Vec<f32>, Vec<f32>) {
         let mut lo = vec![f32::INFINITY; dim];
         let mut hi = vec![f32::NEG_INFINITY; dim];
         for r in rows {
@@ -55,17 +58,25 @@ impl LimitsNormalizer {
     /// Inverse of [`Self::normalize`].
     pub fn unnormalize(&self, xs: &Tensor) -> Result<Tensor> {
         let range = (&self.max - &self.min)?;
-        ((xs + 1.0)? * 0.5)?.broadcast_mul(&range)?.broadcast_add(&self.min)
+        ((xs + 1.0)? * 0.5)?
+            .broadcast_mul(&range)?
+            .broadcast_add(&self.min)
     }
 
     /// Normalises one vector without tensors (hot path of the planner).
     pub fn normalize_vec(&self, x: &[f32]) -> Vec<f32> {
-        x.iter().zip(self.lo.iter().zip(&self.hi)).map(|(v, (l, h))| 2.0 * (v - l) / (h - l) - 1.0).collect()
+        x.iter()
+            .zip(self.lo.iter().zip(&self.hi))
+            .map(|(v, (l, h))| 2.0 * (v - l) / (h - l) - 1.0)
+            .collect()
     }
 
     /// Inverse of [`Self::normalize_vec`].
     pub fn unnormalize_vec(&self, x: &[f32]) -> Vec<f32> {
-        x.iter().zip(self.lo.iter().zip(&self.hi)).map(|(v, (l, h))| (v + 1.0) * 0.5 * (h - l) + l).collect()
+        x.iter()
+            .zip(self.lo.iter().zip(&self.hi))
+            .map(|(v, (l, h))| (v + 1.0) * 0.5 * (h - l) + l)
+            .collect()
     }
 }
 
@@ -77,10 +88,19 @@ mod tests {
     fn round_trip_and_constant_dims() -> Result<()> {
         let rows = [[0f32, 5.0, 2.0], [10.0, 5.0, 4.0]];
         let (lo, hi) = LimitsNormalizer::stats(rows.iter(), 3);
-        assert_eq!((lo.clone(), hi.clone()), (vec![0.0, 4.0, 2.0], vec![10.0, 6.0, 4.0]));
+        assert_eq!(
+            (lo.clone(), hi.clone()),
+            (vec![0.0, 4.0, 2.0], vec![10.0, 6.0, 4.0])
+        );
         let store = crate::policy::params::ParamStore::new(0);
-        store.insert("min", &Tensor::new(lo.as_slice(), &candle_core::Device::Cpu)?)?;
-        store.insert("max", &Tensor::new(hi.as_slice(), &candle_core::Device::Cpu)?)?;
+        store.insert(
+            "min",
+            &Tensor::new(lo.as_slice(), &candle_core::Device::Cpu)?,
+        )?;
+        store.insert(
+            "max",
+            &Tensor::new(hi.as_slice(), &candle_core::Device::Cpu)?,
+        )?;
         let n = LimitsNormalizer::new(3, store.var_builder())?;
         assert_eq!(n.normalize_vec(&[5.0, 5.0, 4.0]), vec![0.0, 0.0, 1.0]);
         let t = Tensor::new(&[[0f32, 5.0, 3.0]], &candle_core::Device::Cpu)?;

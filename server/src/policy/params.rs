@@ -24,7 +24,10 @@ pub struct ParamStore {
 impl ParamStore {
     /// An empty store whose missing variables are initialised from `seed`.
     pub fn new(seed: u64) -> Self {
-        Self { vars: Arc::default(), rng: Arc::new(Mutex::new(Rng::new(seed))) }
+        Self {
+            vars: Arc::default(),
+            rng: Arc::new(Mutex::new(Rng::new(seed))),
+        }
     }
 
     /// A `VarBuilder` that creates missing variables in this store (f32, CPU).
@@ -34,7 +37,10 @@ impl ParamStore {
 
     /// All variables whose name starts with one of `prefixes`, sorted by name.
     pub fn vars_with_prefix(&self, prefixes: &[&str]) -> Vec<(String, Var)> {
-        let vars = self.vars.lock().expect("param store poisoned: this is a bug");
+        let vars = self
+            .vars
+            .lock()
+            .expect("param store poisoned: this is a bug");
         vars.iter()
             .filter(|(k, _)| prefixes.iter().any(|p| k.starts_with(p)))
             .map(|(k, v)| (k.clone(), v.clone()))
@@ -43,26 +49,40 @@ impl ParamStore {
 
     /// The variable called `name`, if it exists.
     pub fn get(&self, name: &str) -> Option<Var> {
-        self.vars.lock().expect("param store poisoned: this is a bug").get(name).cloned()
+        self.vars
+            .lock()
+            .expect("param store poisoned: this is a bug")
+            .get(name)
+            .cloned()
     }
 
     /// Inserts (or replaces) a variable holding a copy of `tensor`.
     pub fn insert(&self, name: &str, tensor: &Tensor) -> Result<Var> {
         // `detach` makes it a non-variable, so `from_tensor` copies instead of sharing storage.
         let var = Var::from_tensor(&tensor.detach())?;
-        self.vars.lock().expect("param store poisoned: this is a bug").insert(name.into(), var.clone());
+        self.vars
+            .lock()
+            .expect("param store poisoned: this is a bug")
+            .insert(name.into(), var.clone());
         Ok(var)
     }
 
     /// Number of scalar parameters under `prefixes`.
     pub fn count(&self, prefixes: &[&str]) -> usize {
-        self.vars_with_prefix(prefixes).iter().map(|(_, v)| v.elem_count()).sum()
+        self.vars_with_prefix(prefixes)
+            .iter()
+            .map(|(_, v)| v.elem_count())
+            .sum()
     }
 
     /// Writes every variable to one safetensors file (atomically: temp file, then rename).
     pub fn save(&self, path: &Path) -> anyhow::Result<()> {
-        let vars = self.vars.lock().expect("param store poisoned: this is a bug");
-        let tensors: Vec<(&String, &Tensor)> = vars.iter().map(|(k, v)| (k, v.as_tensor())).collect();
+        let vars = self
+            .vars
+            .lock()
+            .expect("param store poisoned: this is a bug");
+        let tensors: Vec<(&String, &Tensor)> =
+            vars.iter().map(|(k, v)| (k, v.as_tensor())).collect();
         let tmp = path.with_extension("safetensors.tmp");
         safetensors::tensor::serialize_to_file(tensors, None, &tmp)
             .with_context(|| format!("writing {}", tmp.display()))?;
@@ -76,9 +96,15 @@ impl ParamStore {
     pub fn load(&self, path: &Path, optional_prefixes: &[&str]) -> anyhow::Result<()> {
         let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
         let file = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| {
-            anyhow::anyhow!("{} is truncated or not a safetensors file: {e}", path.display())
+            anyhow::anyhow!(
+                "{} is truncated or not a safetensors file: {e}",
+                path.display()
+            )
         })?;
-        let vars = self.vars.lock().expect("param store poisoned: this is a bug");
+        let vars = self
+            .vars
+            .lock()
+            .expect("param store poisoned: this is a bug");
         let mut problems = Vec::new();
         for (name, var) in vars.iter() {
             match file.tensor(name) {
@@ -93,12 +119,18 @@ impl ParamStore {
         }
         for name in file.names() {
             if !vars.contains_key(name) && !optional_prefixes.iter().any(|p| name.starts_with(p)) {
-                problems.push(format!("unexpected tensor `{name}` (config and weights disagree)"));
+                problems.push(format!(
+                    "unexpected tensor `{name}` (config and weights disagree)"
+                ));
             }
         }
         if !problems.is_empty() {
             problems.sort();
-            bail!("{} does not match its config:\n  {}", path.display(), problems.join("\n  "));
+            bail!(
+                "{} does not match its config:\n  {}",
+                path.display(),
+                problems.join("\n  ")
+            );
         }
         for (name, var) in vars.iter() {
             let view = file.tensor(name).expect("checked above: this is a bug");
@@ -125,12 +157,23 @@ fn safetensor_to_tensor(view: &safetensors::tensor::TensorView<'_>) -> anyhow::R
 impl ParamStore {
     fn init(&self, shape: &Shape, h: Init) -> Result<Tensor> {
         let n = shape.elem_count();
-        let mut rng = self.rng.lock().expect("param store poisoned: this is a bug");
+        let mut rng = self
+            .rng
+            .lock()
+            .expect("param store poisoned: this is a bug");
         let data: Vec<f32> = match h {
             Init::Const(v) => vec![v as f32; n],
-            Init::Randn { mean, stdev } => (0..n).map(|_| (mean + stdev * rng.normal()) as f32).collect(),
-            Init::Uniform { lo, up } => (0..n).map(|_| (lo + (up - lo) * rng.uniform()) as f32).collect(),
-            Init::Kaiming { dist, fan, non_linearity } => {
+            Init::Randn { mean, stdev } => (0..n)
+                .map(|_| (mean + stdev * rng.normal()) as f32)
+                .collect(),
+            Init::Uniform { lo, up } => (0..n)
+                .map(|_| (lo + (up - lo) * rng.uniform()) as f32)
+                .collect(),
+            Init::Kaiming {
+                dist,
+                fan,
+                non_linearity,
+            } => {
                 let std = non_linearity.gain() / (fan.for_shape(shape) as f64).sqrt();
                 match dist {
                     candle_nn::init::NormalOrUniform::Normal => {
@@ -138,7 +181,9 @@ impl ParamStore {
                     }
                     candle_nn::init::NormalOrUniform::Uniform => {
                         let b = 3f64.sqrt() * std;
-                        (0..n).map(|_| (b * (2.0 * rng.uniform() - 1.0)) as f32).collect()
+                        (0..n)
+                            .map(|_| (b * (2.0 * rng.uniform() - 1.0)) as f32)
+                            .collect()
                     }
                 }
             }
@@ -151,7 +196,11 @@ impl SimpleBackend for ParamStore {
     fn get(&self, s: Shape, name: &str, h: Init, dtype: DType, dev: &Device) -> Result<Tensor> {
         if let Some(var) = self.get(name) {
             if var.shape() != &s {
-                candle_core::bail!("shape mismatch for {name}: {:?} vs {:?}", var.dims(), s.dims());
+                candle_core::bail!(
+                    "shape mismatch for {name}: {:?} vs {:?}",
+                    var.dims(),
+                    s.dims()
+                );
             }
             return var.as_tensor().to_dtype(dtype)?.to_device(dev);
         }

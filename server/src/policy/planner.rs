@@ -48,7 +48,13 @@ pub struct EpisodeState {
 impl EpisodeState {
     /// A fresh episode whose sampling noise comes from `seed`.
     pub fn new(seed: u64) -> Self {
-        Self { step: 0, seed, history: VecDeque::new(), plan: None, rng: Rng::new(seed) }
+        Self {
+            step: 0,
+            seed,
+            history: VecDeque::new(),
+            plan: None,
+            rng: Rng::new(seed),
+        }
     }
 
     /// The plan being followed, if any.
@@ -126,28 +132,48 @@ fn observation_batch(inputs: &[StepInput]) -> Result<ObservationBatch> {
                 }
             }
             let d = v.len() / inputs.len();
-            Ok(ObservationBatch::State(Tensor::from_vec(v, (inputs.len(), d), &dev)?))
+            Ok(ObservationBatch::State(Tensor::from_vec(
+                v,
+                (inputs.len(), d),
+                &dev,
+            )?))
         }
         Observation::Image { height, width, .. } => {
             let (h, w) = (*height, *width);
             let mut v = Vec::new();
             for i in inputs {
                 match &i.observation {
-                    Observation::Image { height, width, rgb } if (*height, *width) == (h, w) => v.extend_from_slice(rgb),
+                    Observation::Image { height, width, rgb } if (*height, *width) == (h, w) => {
+                        v.extend_from_slice(rgb)
+                    }
                     _ => candle_core::bail!("a batch mixes observation kinds or image sizes"),
                 }
             }
-            Ok(ObservationBatch::Image(Tensor::from_vec(v, (inputs.len(), h, w, 3), &dev)?))
+            Ok(ObservationBatch::Image(Tensor::from_vec(
+                v,
+                (inputs.len(), h, w, 3),
+                &dev,
+            )?))
         }
     }
 }
 
 /// Skill-predictor inputs for the episodes in `which`, language padded to the longest.
-fn skill_inputs(model: &SkillDiffuser, states: &[EpisodeState], insts: &[&InstructionEmbedding]) -> Result<SkillInputs> {
+fn skill_inputs(
+    model: &SkillDiffuser,
+    states: &[EpisodeState],
+    insts: &[&InstructionEmbedding],
+) -> Result<SkillInputs> {
     let dev = Device::Cpu;
     let c = model.cfg.skill_predictor.context;
     let d = model.cfg.observation.latent_dim();
-    let l = insts.iter().map(|e| e.tokens.dim(0)).collect::<Result<Vec<_>>>()?.into_iter().max().unwrap_or(1);
+    let l = insts
+        .iter()
+        .map(|e| e.tokens.dim(0))
+        .collect::<Result<Vec<_>>>()?
+        .into_iter()
+        .max()
+        .unwrap_or(1);
     let (mut lang, mut lmask) = (Vec::new(), Vec::new());
     for e in insts {
         let n = e.tokens.dim(0)?;
@@ -177,7 +203,11 @@ fn skill_inputs(model: &SkillDiffuser, states: &[EpisodeState], insts: &[&Instru
 }
 
 /// Runs one step for every input (all of one observation kind). See the module docs.
-pub fn plan_step(model: &SkillDiffuser, sampler: Sampler, inputs: Vec<StepInput>) -> Result<(Vec<StepOutput>, StageTimes)> {
+pub fn plan_step(
+    model: &SkillDiffuser,
+    sampler: Sampler,
+    inputs: Vec<StepInput>,
+) -> Result<(Vec<StepOutput>, StageTimes)> {
     let mut times = StageTimes::default();
     if inputs.is_empty() {
         return Ok((Vec::new(), times));
@@ -197,7 +227,10 @@ pub fn plan_step(model: &SkillDiffuser, sampler: Sampler, inputs: Vec<StepInput>
         while s.history.len() > model.cfg.skill_predictor.context {
             s.history.pop_front();
         }
-        let stale = s.plan.as_ref().is_none_or(|p| s.step - p.made_at >= model.cfg.replan_every as u64);
+        let stale = s
+            .plan
+            .as_ref()
+            .is_none_or(|p| s.step - p.made_at >= model.cfg.replan_every as u64);
         if stale || inp.force_replan {
             replan.push(i);
         }
@@ -207,24 +240,45 @@ pub fn plan_step(model: &SkillDiffuser, sampler: Sampler, inputs: Vec<StepInput>
     if !replan.is_empty() {
         let t1 = Instant::now();
         let sub: Vec<EpisodeState> = replan.iter().map(|&i| states[i].clone()).collect();
-        let insts: Vec<&InstructionEmbedding> = replan.iter().map(|&i| inputs[i].instruction.as_ref()).collect();
-        let z = model.skill_predictor.forward(&skill_inputs(model, &sub, &insts)?, None)?;
+        let insts: Vec<&InstructionEmbedding> = replan
+            .iter()
+            .map(|&i| inputs[i].instruction.as_ref())
+            .collect();
+        let z = model
+            .skill_predictor
+            .forward(&skill_inputs(model, &sub, &insts)?, None)?;
         let mut scratch = Rng::new(0); // unused: no k-means or dropout outside training
         let vq = model.vq.forward(&z, false, &mut scratch)?;
         times.skill_ns = t1.elapsed().as_nanos() as u64;
         let t2 = Instant::now();
-        let cur: Vec<f32> = replan.iter().flat_map(|&i| latents[i].iter().copied()).collect();
+        let cur: Vec<f32> = replan
+            .iter()
+            .flat_map(|&i| latents[i].iter().copied())
+            .collect();
         let cur = Tensor::from_vec(cur, (replan.len(), d), &dev)?;
         let mut rngs: Vec<Rng> = replan.iter().map(|&i| states[i].rng.clone()).collect();
         let plans = {
             let mut refs: Vec<&mut Rng> = rngs.iter_mut().collect();
-            diffusion::sample(&model.unet, &model.schedule, &model.cfg.diffusion, sampler, &vq.quantized, &cur, h, &mut refs)?
+            diffusion::sample(
+                &model.unet,
+                &model.schedule,
+                &model.cfg.diffusion,
+                sampler,
+                &vq.quantized,
+                &cur,
+                h,
+                &mut refs,
+            )?
         };
         let plans = plans.to_vec3::<f32>()?;
         for (j, &i) in replan.iter().enumerate() {
             let s = &mut states[i];
             s.rng = rngs[j].clone();
-            s.plan = Some(Plan { latents: plans[j].concat(), made_at: s.step, skill: vq.indices[j] });
+            s.plan = Some(Plan {
+                latents: plans[j].concat(),
+                made_at: s.step,
+                skill: vq.indices[j],
+            });
         }
         times.denoise_ns = t2.elapsed().as_nanos() as u64;
     }
@@ -232,14 +286,21 @@ pub fn plan_step(model: &SkillDiffuser, sampler: Sampler, inputs: Vec<StepInput>
     let t3 = Instant::now();
     let mut next = Vec::with_capacity(states.len() * d);
     for s in &states {
-        let p = s.plan.as_ref().expect("every episode has a plan after step 2: this is a bug");
+        let p = s
+            .plan
+            .as_ref()
+            .expect("every episode has a plan after step 2: this is a bug");
         let k = ((s.step - p.made_at) as usize + 1).min(h - 1);
         next.extend_from_slice(&p.latents[k * d..(k + 1) * d]);
     }
     let b = states.len();
     let cur = Tensor::from_vec(latents.concat(), (b, d), &dev)?;
     let next = Tensor::from_vec(next, (b, d), &dev)?;
-    let actions = model.inverse_dynamics.forward(&cur, &next)?.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+    let actions = model
+        .inverse_dynamics
+        .forward(&cur, &next)?
+        .to_dtype(DType::F32)?
+        .to_vec2::<f32>()?;
     times.inverse_ns = t3.elapsed().as_nanos() as u64;
     // 4. un-normalise, clip, advance
     let (lo, hi) = (&model.cfg.action_low, &model.cfg.action_high);
@@ -248,13 +309,28 @@ pub fn plan_step(model: &SkillDiffuser, sampler: Sampler, inputs: Vec<StepInput>
         .zip(actions)
         .zip(&replan_flags(b, &replan))
         .map(|((mut s, a), &replanned)| {
-            let action: Vec<f32> =
-                model.action_norm.unnormalize_vec(&a).iter().enumerate().map(|(i, v)| v.clamp(lo[i], hi[i])).collect();
+            let action: Vec<f32> = model
+                .action_norm
+                .unnormalize_vec(&a)
+                .iter()
+                .enumerate()
+                .map(|(i, v)| v.clamp(lo[i], hi[i]))
+                .collect();
             let p = s.plan.as_ref().expect("planned above: this is a bug");
-            let plan = p.latents.chunks(d).flat_map(|r| model.latent_norm.unnormalize_vec(r)).collect();
+            let plan = p
+                .latents
+                .chunks(d)
+                .flat_map(|r| model.latent_norm.unnormalize_vec(r))
+                .collect();
             let skill = p.skill;
             s.step += 1;
-            StepOutput { episode: s, skill, replanned, plan, action }
+            StepOutput {
+                episode: s,
+                skill,
+                replanned,
+                plan,
+                action,
+            }
         })
         .collect();
     Ok((outputs, times))

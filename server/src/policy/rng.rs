@@ -21,7 +21,9 @@ impl Rng {
             z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
             z ^ (z >> 31)
         };
-        Self { s: [next(), next(), next(), next()] }
+        Self {
+            s: [next(), next(), next(), next()],
+        }
     }
 
     /// The raw state, for checkpoints.
@@ -84,10 +86,17 @@ mod tests {
     fn same_seed_same_stream_and_sane_moments() {
         let (mut a, mut b) = (Rng::new(7), Rng::new(7));
         let xs: Vec<f64> = (0..20_000).map(|_| a.normal()).collect();
-        assert!(xs.iter().zip((0..).map(|_| b.normal())).all(|(x, y)| *x == y));
+        assert!(
+            xs.iter()
+                .zip((0..).map(|_| b.normal()))
+                .all(|(x, y)| *x == y)
+        );
         let mean = xs.iter().sum::<f64>() / xs.len() as f64;
         let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / xs.len() as f64;
-        assert!(mean.abs() < 0.03 && (var - 1.0).abs() < 0.05, "mean {mean} var {var}");
+        assert!(
+            mean.abs() < 0.03 && (var - 1.0).abs() < 0.05,
+            "mean {mean} var {var}"
+        );
         assert_ne!(Rng::new(1).next_u64(), Rng::new(2).next_u64());
     }
 }

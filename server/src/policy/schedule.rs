@@ -19,7 +19,10 @@ pub struct ScheduleConfig {
 
 impl Default for ScheduleConfig {
     fn default() -> Self {
-        Self { timesteps: 200, cosine_s: 0.008 }
+        Self {
+            timesteps: 200,
+            cosine_s: 0.008,
+        }
     }
 }
 
@@ -43,7 +46,8 @@ pub struct Schedule {
 /// The closed form ᾱ(t) of the cosine schedule, for t in [0, T].
 pub fn cosine_alpha_bar(t: f64, cfg: &ScheduleConfig) -> f64 {
     let f = |t: f64| {
-        let x = (t / cfg.timesteps as f64 + cfg.cosine_s) / (1.0 + cfg.cosine_s) * std::f64::consts::FRAC_PI_2;
+        let x = (t / cfg.timesteps as f64 + cfg.cosine_s) / (1.0 + cfg.cosine_s)
+            * std::f64::consts::FRAC_PI_2;
         x.cos().powi(2)
     };
     f(t) / f(0.0)
@@ -55,7 +59,8 @@ impl Schedule {
         let n = cfg.timesteps;
         let betas: Vec<f64> = (1..=n)
             .map(|t| {
-                let b = 1.0 - cosine_alpha_bar(t as f64, cfg) / cosine_alpha_bar(t as f64 - 1.0, cfg);
+                let b =
+                    1.0 - cosine_alpha_bar(t as f64, cfg) / cosine_alpha_bar(t as f64 - 1.0, cfg);
                 b.clamp(0.0, 0.999)
             })
             .collect();
@@ -65,8 +70,9 @@ impl Schedule {
             acc *= 1.0 - b;
             alphas_cumprod.push(acc);
         }
-        let alphas_cumprod_prev: Vec<f64> =
-            std::iter::once(1.0).chain(alphas_cumprod[..n - 1].iter().copied()).collect();
+        let alphas_cumprod_prev: Vec<f64> = std::iter::once(1.0)
+            .chain(alphas_cumprod[..n - 1].iter().copied())
+            .collect();
         let mut c1 = Vec::with_capacity(n);
         let mut c2 = Vec::with_capacity(n);
         let mut logvar = Vec::with_capacity(n);
@@ -123,7 +129,11 @@ mod tests {
         assert!((s.betas[199] - 0.999).abs() < 1e-12);
         assert!(s.betas.windows(2).all(|w| w[0] <= w[1]), "betas increase");
         // Hand values: ᾱ(1) = cos²((1/200 + s)/(1+s)·π/2) / cos²(s/(1+s)·π/2).
-        let f = |t: f64| ((t / 200.0 + 0.008) / 1.008 * std::f64::consts::FRAC_PI_2).cos().powi(2);
+        let f = |t: f64| {
+            ((t / 200.0 + 0.008) / 1.008 * std::f64::consts::FRAC_PI_2)
+                .cos()
+                .powi(2)
+        };
         assert!((s.alphas_cumprod[0] - f(1.0) / f(0.0)).abs() < 1e-15);
         assert!((s.alphas_cumprod[99] - f(100.0) / f(0.0)).abs() < 1e-12);
     }

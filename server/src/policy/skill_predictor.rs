@@ -34,7 +34,16 @@ pub struct SkillPredictorConfig {
 
 impl Default for SkillPredictorConfig {
     fn default() -> Self {
-        Self { dim: 128, heads: 4, layers: 1, mlp_dim: 512, dropout: 0.1, context: 8, max_timestep: 200, skill_dim: 128 }
+        Self {
+            dim: 128,
+            heads: 4,
+            layers: 1,
+            mlp_dim: 512,
+            dropout: 0.1,
+            context: 8,
+            max_timestep: 200,
+            skill_dim: 128,
+        }
     }
 }
 
@@ -92,16 +101,33 @@ impl Block {
             }
         };
         // 1. attention
-        let qkv = self.qkv.forward(&self.ln1.forward(xs)?)?.reshape((b, s, 3, self.heads, dh))?;
-        let q = qkv.narrow(2, 0, 1)?.squeeze(2)?.transpose(1, 2)?.contiguous()?; // (B, h, S, dh)
-        let k = qkv.narrow(2, 1, 1)?.squeeze(2)?.transpose(1, 2)?.contiguous()?;
-        let v = qkv.narrow(2, 2, 1)?.squeeze(2)?.transpose(1, 2)?.contiguous()?;
+        let qkv = self
+            .qkv
+            .forward(&self.ln1.forward(xs)?)?
+            .reshape((b, s, 3, self.heads, dh))?;
+        let q = qkv
+            .narrow(2, 0, 1)?
+            .squeeze(2)?
+            .transpose(1, 2)?
+            .contiguous()?; // (B, h, S, dh)
+        let k = qkv
+            .narrow(2, 1, 1)?
+            .squeeze(2)?
+            .transpose(1, 2)?
+            .contiguous()?;
+        let v = qkv
+            .narrow(2, 2, 1)?
+            .squeeze(2)?
+            .transpose(1, 2)?
+            .contiguous()?;
         let att = (q.matmul(&k.t()?)? / (dh as f64).sqrt())?.broadcast_add(bias)?;
         let att = drop(candle_nn::ops::softmax(&att, D::Minus1)?)?;
         let y = att.matmul(&v)?.transpose(1, 2)?.reshape((b, s, d))?;
         let xs = (xs + drop(self.proj.forward(&y)?)?)?;
         // 2. MLP
-        let h = self.fc_out.forward(&self.fc.forward(&self.ln2.forward(&xs)?)?.relu()?)?;
+        let h = self
+            .fc_out
+            .forward(&self.fc.forward(&self.ln2.forward(&xs)?)?.relu()?)?;
         &xs + drop(h)?
     }
 }
@@ -121,15 +147,30 @@ pub struct SkillPredictor {
 
 impl SkillPredictor {
     /// Builds it for `lang_dim`-wide language tokens and `latent_dim` observation latents.
-    pub fn new(lang_dim: usize, latent_dim: usize, cfg: &SkillPredictorConfig, vb: VarBuilder) -> Result<Self> {
+    pub fn new(
+        lang_dim: usize,
+        latent_dim: usize,
+        cfg: &SkillPredictorConfig,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         if cfg.dim % cfg.heads != 0 {
-            candle_core::bail!("skill_predictor: dim {} not divisible by heads {}", cfg.dim, cfg.heads);
+            candle_core::bail!(
+                "skill_predictor: dim {} not divisible by heads {}",
+                cfg.dim,
+                cfg.heads
+            );
         }
-        let blocks = (0..cfg.layers).map(|i| Block::new(cfg, vb.pp(format!("blocks.{i}")))).collect::<Result<_>>()?;
+        let blocks = (0..cfg.layers)
+            .map(|i| Block::new(cfg, vb.pp(format!("blocks.{i}"))))
+            .collect::<Result<_>>()?;
         Ok(Self {
             embed_lang: candle_nn::linear(lang_dim, cfg.dim, vb.pp("embed_lang"))?,
             embed_state: candle_nn::linear(latent_dim, cfg.dim, vb.pp("embed_state"))?,
-            embed_timestep: candle_nn::embedding(cfg.max_timestep, cfg.dim, vb.pp("embed_timestep"))?,
+            embed_timestep: candle_nn::embedding(
+                cfg.max_timestep,
+                cfg.dim,
+                vb.pp("embed_timestep"),
+            )?,
             embed_ln: LayerNorm::new(cfg.dim, 1e-5, vb.pp("embed_ln"))?,
             blocks,
             ln_f: LayerNorm::new(cfg.dim, 1e-5, vb.pp("ln_f"))?,
@@ -150,16 +191,23 @@ impl SkillPredictor {
         let c = inp.states.dim(1)?;
         let s = l + c;
         // 1. tokens
-        let ts = inp.timesteps.clamp(0u32, (self.cfg.max_timestep - 1) as u32)?;
+        let ts = inp
+            .timesteps
+            .clamp(0u32, (self.cfg.max_timestep - 1) as u32)?;
         let lang = self.embed_lang.forward(&inp.lang)?;
-        let states = self.embed_state.forward(&inp.states)?.add(&self.embed_timestep.forward(&ts)?)?;
+        let states = self
+            .embed_state
+            .forward(&inp.states)?
+            .add(&self.embed_timestep.forward(&ts)?)?;
         let mut xs = self.embed_ln.forward(&Tensor::cat(&[lang, states], 1)?)?; // (B, S, d)
         if let Some(r) = rng.as_deref_mut() {
             xs = dropout(&xs, self.cfg.dropout, r)?;
         }
         // 2. causal + padding mask, as an additive bias (B, 1, S, S)
         let keys = Tensor::cat(&[&inp.lang_mask, &inp.state_mask], 1)?.to_dtype(DType::F32)?; // (B, S)
-        let causal: Vec<f32> = (0..s * s).map(|i| if i % s <= i / s { 1.0 } else { 0.0 }).collect();
+        let causal: Vec<f32> = (0..s * s)
+            .map(|i| if i % s <= i / s { 1.0 } else { 0.0 })
+            .collect();
         let causal = Tensor::from_vec(causal, (1, s, s), xs.device())?;
         let allowed = keys.unsqueeze(1)?.broadcast_mul(&causal)?; // (B, S, S)
         let bias = ((allowed - 1.0)? * 1e9)?.unsqueeze(1)?;
@@ -197,14 +245,26 @@ mod tests {
     #[test]
     fn padding_is_masked_out() -> Result<()> {
         let store = ParamStore::new(0);
-        let cfg = SkillPredictorConfig { dim: 16, heads: 4, mlp_dim: 32, context: 3, ..Default::default() };
+        let cfg = SkillPredictorConfig {
+            dim: 16,
+            heads: 4,
+            mlp_dim: 32,
+            context: 3,
+            ..Default::default()
+        };
         let sp = SkillPredictor::new(6, 4, &cfg, store.var_builder())?;
         let a = inputs(5, 0)?;
         // The same tokens with two garbage padding tokens inserted before the states.
         let mut b = inputs(5, 0)?;
         let garbage = Tensor::ones((1, 2, 6), DType::F32, &Device::Cpu)?;
         b.lang = Tensor::cat(&[&b.lang, &garbage], 1)?;
-        b.lang_mask = Tensor::cat(&[&b.lang_mask, &Tensor::zeros((1, 2), DType::U32, &Device::Cpu)?], 1)?;
+        b.lang_mask = Tensor::cat(
+            &[
+                &b.lang_mask,
+                &Tensor::zeros((1, 2), DType::U32, &Device::Cpu)?,
+            ],
+            1,
+        )?;
         let (za, zb) = (sp.forward(&a, None)?, sp.forward(&b, None)?);
         let diff = (za - zb)?.abs()?.max_all()?.to_scalar::<f32>()?;
         assert!(diff < 1e-5, "{diff}");

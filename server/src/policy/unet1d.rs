@@ -5,11 +5,11 @@
 //! multiplied by the mask (0 = the null condition of classifier-free guidance) and concatenated
 //! with the time embedding; every residual block adds a projection of that embedding.
 //! Departure from the paper: upsampling is nearest-neighbour ×2 + Conv1d(k3) instead of
-//! ConvTranspose1d(k4, s2), which has no backward in candle.
+//! ConvTranspose1d(k4, s2), which has no backward in candle. Activations are `(B, L, C)`.
 
 use super::layers::{Mlp2, mish};
 use candle_core::{D, DType, Module, Result, Tensor};
-use candle_nn::{Conv1d, Conv1dConfig, GroupNorm, Linear, VarBuilder};
+use candle_nn::{Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 /// U-Net settings.
@@ -28,7 +28,12 @@ pub struct UNetConfig {
 
 impl Default for UNetConfig {
     fn default() -> Self {
-        Self { dim: 128, dim_mults: vec![1, 4, 8], kernel_size: 5, groups: 8 }
+        Self {
+            dim: 128,
+            dim_mults: vec![1, 4, 8],
+            kernel_size: 5,
+            groups: 8,
+        }
     }
 }
 
@@ -37,46 +42,145 @@ impl UNetConfig {
     pub fn validate(&self, horizon: usize) -> Result<()> {
         let down = 1usize << self.dim_mults.len().saturating_sub(1);
         if self.dim_mults.is_empty() || horizon % down != 0 {
-            candle_core::bail!("unet: horizon {horizon} must be divisible by 2^(levels-1) = {down}");
+            candle_core::bail!(
+                "unet: horizon {horizon} must be divisible by 2^(levels-1) = {down}"
+            );
         }
         if self.kernel_size % 2 == 0 {
             candle_core::bail!("unet: kernel_size must be odd, got {}", self.kernel_size);
         }
-        if self.dim_mults.iter().any(|m| (self.dim * m) % self.groups != 0) || self.dim % 2 != 0 {
-            candle_core::bail!("unet: every channel count dim·mult must be divisible by groups {}", self.groups);
+        if self
+            .dim_mults
+            .iter()
+            .any(|m| (self.dim * m) % self.groups != 0)
+            || self.dim % 2 != 0
+        {
+            candle_core::bail!(
+                "unet: every channel count dim·mult must be divisible by groups {}",
+                self.groups
+            );
         }
         Ok(())
     }
 }
 
-/// Conv1d with explicit zero padding: candle's backward is far faster with `padding: 0`.
+/// A 1-D convolution over `(B, L, C)` sequences, as im2col + one matmul.
+///
+/// Written out because candle 0.11.1's conv1d weight gradient is wrong for batches larger than
+/// one (measured against finite differences; see docs/method.md), and because keeping the
+/// channels last avoids transposes between layers. The weight is stored as `(k, C_in, C_out)`,
+/// which reshapes for free into the matmul's `(k·C_in, C_out)`.
 #[derive(Debug, Clone)]
-struct PaddedConv {
-    conv: Conv1d,
-    pad_left: usize,
-    pad_right: usize,
+struct Conv {
+    weight: Tensor,
+    bias: Tensor,
+    k: usize,
+    pad: (usize, usize),
 }
 
-impl PaddedConv {
-    fn new(c_in: usize, c_out: usize, k: usize, stride: usize, pads: (usize, usize), vb: VarBuilder) -> Result<Self> {
-        let cfg = Conv1dConfig { stride, ..Default::default() };
-        Ok(Self { conv: candle_nn::conv1d(c_in, c_out, k, cfg, vb)?, pad_left: pads.0, pad_right: pads.1 })
+impl Conv {
+    fn new(
+        c_in: usize,
+        c_out: usize,
+        k: usize,
+        pad: (usize, usize),
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let fan_in = (c_in * k) as f64;
+        let weight = vb.get_with_hints(
+            (k, c_in, c_out),
+            "weight",
+            candle_nn::Init::Randn {
+                mean: 0.0,
+                stdev: (2.0 / fan_in).sqrt(),
+            },
+        )?;
+        let bound = 1.0 / fan_in.sqrt();
+        let bias = vb.get_with_hints(
+            c_out,
+            "bias",
+            candle_nn::Init::Uniform {
+                lo: -bound,
+                up: bound,
+            },
+        )?;
+        Ok(Self {
+            weight,
+            bias,
+            k,
+            pad,
+        })
     }
 }
 
-impl Module for PaddedConv {
+impl Module for Conv {
+    /// `(B, L, C_in)` → `(B, L + pad − k + 1, C_out)`.
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        if self.pad_left + self.pad_right == 0 {
-            return self.conv.forward(xs);
-        }
-        self.conv.forward(&xs.pad_with_zeros(2, self.pad_left, self.pad_right)?)
+        let (b, _, c_in) = xs.dims3()?;
+        let xs = if self.pad != (0, 0) {
+            xs.pad_with_zeros(1, self.pad.0, self.pad.1)?
+        } else {
+            xs.clone()
+        };
+        let l_out = xs.dim(1)? + 1 - self.k;
+        let patches = if self.k == 1 {
+            xs
+        } else {
+            let views = (0..self.k)
+                .map(|j| xs.narrow(1, j, l_out))
+                .collect::<Result<Vec<_>>>()?;
+            Tensor::cat(&views, 2)? // (B, L_out, k·C_in), tap-major like the weight
+        };
+        let c_out = self.bias.dim(0)?;
+        let w = self.weight.reshape((self.k * c_in, c_out))?;
+        patches
+            .reshape((b * l_out, self.k * c_in))?
+            .matmul(&w)?
+            .broadcast_add(&self.bias)?
+            .reshape((b, l_out, c_out))
     }
 }
 
-/// Conv1d → GroupNorm → Mish.
+/// GroupNorm over `(B, L, C)`: statistics per sample and group of C/G channels, over all L.
+#[derive(Debug, Clone)]
+struct GroupNorm {
+    weight: Tensor,
+    bias: Tensor,
+    groups: usize,
+}
+
+impl GroupNorm {
+    fn new(groups: usize, c: usize, vb: VarBuilder) -> Result<Self> {
+        let weight = vb.get_with_hints(c, "weight", candle_nn::Init::Const(1.0))?;
+        let bias = vb.get_with_hints(c, "bias", candle_nn::Init::Const(0.0))?;
+        Ok(Self {
+            weight,
+            bias,
+            groups,
+        })
+    }
+}
+
+impl Module for GroupNorm {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        let (b, l, c) = xs.dims3()?;
+        let g = self.groups;
+        let n = (l * (c / g)) as f64;
+        let x = xs.reshape((b, l, g, c / g))?;
+        let mean = (x.sum_keepdim(3)?.sum_keepdim(1)? / n)?;
+        let xc = x.broadcast_sub(&mean)?;
+        let var = (xc.sqr()?.sum_keepdim(3)?.sum_keepdim(1)? / n)?;
+        let xn = xc
+            .broadcast_div(&(var + 1e-5)?.sqrt()?)?
+            .reshape((b, l, c))?;
+        xn.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)
+    }
+}
+
+/// Conv → GroupNorm → Mish.
 #[derive(Debug, Clone)]
 struct ConvBlock {
-    conv: PaddedConv,
+    conv: Conv,
     norm: GroupNorm,
 }
 
@@ -84,8 +188,8 @@ impl ConvBlock {
     fn new(c_in: usize, c_out: usize, cfg: &UNetConfig, vb: VarBuilder) -> Result<Self> {
         let p = cfg.kernel_size / 2;
         Ok(Self {
-            conv: PaddedConv::new(c_in, c_out, cfg.kernel_size, 1, (p, p), vb.pp("conv"))?,
-            norm: candle_nn::group_norm(cfg.groups, c_out, 1e-5, vb.pp("norm"))?,
+            conv: Conv::new(c_in, c_out, cfg.kernel_size, (p, p), vb.pp("conv"))?,
+            norm: GroupNorm::new(cfg.groups, c_out, vb.pp("norm"))?,
         })
     }
 }
@@ -102,13 +206,22 @@ struct ResidualBlock {
     block1: ConvBlock,
     block2: ConvBlock,
     emb_proj: Linear,
-    residual: Option<PaddedConv>,
+    residual: Option<Conv>,
 }
 
 impl ResidualBlock {
-    fn new(c_in: usize, c_out: usize, emb_dim: usize, cfg: &UNetConfig, vb: VarBuilder) -> Result<Self> {
-        let residual =
-            if c_in != c_out { Some(PaddedConv::new(c_in, c_out, 1, 1, (0, 0), vb.pp("residual"))?) } else { None };
+    fn new(
+        c_in: usize,
+        c_out: usize,
+        emb_dim: usize,
+        cfg: &UNetConfig,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let residual = if c_in != c_out {
+            Some(Conv::new(c_in, c_out, 1, (0, 0), vb.pp("residual"))?)
+        } else {
+            None
+        };
         Ok(Self {
             block1: ConvBlock::new(c_in, c_out, cfg, vb.pp("block1"))?,
             block2: ConvBlock::new(c_out, c_out, cfg, vb.pp("block2"))?,
@@ -117,10 +230,12 @@ impl ResidualBlock {
         })
     }
 
-    /// `xs (B, C_in, L)`, `emb (B, E)` → `(B, C_out, L)`.
+    /// `xs (B, L, C_in)`, `emb (B, E)` → `(B, L, C_out)`.
     fn forward(&self, xs: &Tensor, emb: &Tensor) -> Result<Tensor> {
-        let e = self.emb_proj.forward(&mish(emb)?)?.unsqueeze(2)?; // (B, C_out, 1)
-        let h = self.block2.forward(&self.block1.forward(xs)?.broadcast_add(&e)?)?;
+        let e = self.emb_proj.forward(&mish(emb)?)?.unsqueeze(1)?; // (B, 1, C_out)
+        let h = self
+            .block2
+            .forward(&self.block1.forward(xs)?.broadcast_add(&e)?)?;
         let r = match &self.residual {
             Some(conv) => conv.forward(xs)?,
             None => xs.clone(),
@@ -133,9 +248,14 @@ impl ResidualBlock {
 pub fn sinusoidal_embedding(t: &Tensor, dim: usize) -> Result<Tensor> {
     let half = dim / 2;
     let scale = (10_000f64).ln() / (half as f64 - 1.0).max(1.0);
-    let freqs: Vec<f32> = (0..half).map(|i| (-(i as f64) * scale).exp() as f32).collect();
+    let freqs: Vec<f32> = (0..half)
+        .map(|i| (-(i as f64) * scale).exp() as f32)
+        .collect();
     let freqs = Tensor::new(freqs.as_slice(), t.device())?.unsqueeze(0)?; // (1, half)
-    let args = t.to_dtype(DType::F32)?.unsqueeze(1)?.broadcast_mul(&freqs)?; // (B, half)
+    let args = t
+        .to_dtype(DType::F32)?
+        .unsqueeze(1)?
+        .broadcast_mul(&freqs)?; // (B, half)
     Tensor::cat(&[args.sin()?, args.cos()?], D::Minus1)
 }
 
@@ -144,7 +264,7 @@ pub fn sinusoidal_embedding(t: &Tensor, dim: usize) -> Result<Tensor> {
 struct DownLevel {
     res1: ResidualBlock,
     res2: ResidualBlock,
-    down: Option<PaddedConv>,
+    down: Option<Conv>,
 }
 
 /// One resolution level of the up path.
@@ -152,7 +272,7 @@ struct DownLevel {
 struct UpLevel {
     res1: ResidualBlock,
     res2: ResidualBlock,
-    up: Option<PaddedConv>,
+    up: Option<Conv>,
 }
 
 /// The ε-model.
@@ -165,13 +285,18 @@ pub struct TemporalUnet {
     mid2: ResidualBlock,
     ups: Vec<UpLevel>,
     final_block: ConvBlock,
-    final_conv: PaddedConv,
+    final_conv: Conv,
     dim: usize,
 }
 
 impl TemporalUnet {
     /// A U-Net over `transition_dim`-channel sequences, conditioned on `cond_dim` skills.
-    pub fn new(transition_dim: usize, cond_dim: usize, cfg: &UNetConfig, vb: VarBuilder) -> Result<Self> {
+    pub fn new(
+        transition_dim: usize,
+        cond_dim: usize,
+        cfg: &UNetConfig,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let dim = cfg.dim;
         let emb_dim = 2 * dim;
         let mut chans = vec![transition_dim];
@@ -184,8 +309,12 @@ impl TemporalUnet {
             downs.push(DownLevel {
                 res1: ResidualBlock::new(c_in, c_out, emb_dim, cfg, vb.pp("res1"))?,
                 res2: ResidualBlock::new(c_out, c_out, emb_dim, cfg, vb.pp("res2"))?,
-                // k3 s2 with left pad 1: identical to padding 1 on both sides for even lengths.
-                down: if i + 1 < n { Some(PaddedConv::new(c_out, c_out, 3, 2, (1, 0), vb.pp("down"))?) } else { None },
+                // k3, stride 2, padding 1: computed at stride 1, then every other output kept.
+                down: if i + 1 < n {
+                    Some(Conv::new(c_out, c_out, 3, (1, 1), vb.pp("down"))?)
+                } else {
+                    None
+                },
             });
         }
         let mid = chans[n];
@@ -195,7 +324,7 @@ impl TemporalUnet {
             ups.push(UpLevel {
                 res1: ResidualBlock::new(c_out * 2, c_in, emb_dim, cfg, vb.pp("res1"))?,
                 res2: ResidualBlock::new(c_in, c_in, emb_dim, cfg, vb.pp("res2"))?,
-                up: Some(PaddedConv::new(c_in, c_in, 3, 1, (1, 1), vb.pp("up"))?),
+                up: Some(Conv::new(c_in, c_in, 3, (1, 1), vb.pp("up"))?),
             });
         }
         Ok(Self {
@@ -206,25 +335,36 @@ impl TemporalUnet {
             mid2: ResidualBlock::new(mid, mid, emb_dim, cfg, vb.pp("mid2"))?,
             ups,
             final_block: ConvBlock::new(chans[1], chans[1], cfg, vb.pp("final_block"))?,
-            final_conv: PaddedConv::new(chans[1], transition_dim, 1, 1, (0, 0), vb.pp("final_conv"))?,
+            final_conv: Conv::new(chans[1], transition_dim, 1, (0, 0), vb.pp("final_conv"))?,
             dim,
         })
     }
 
     /// `x (B, H, D)`, `t (B,)` u32 step indices, `cond (B, cond_dim)`, `cond_mask (B, 1)` → `(B, H, D)`.
-    pub fn forward(&self, x: &Tensor, t: &Tensor, cond: &Tensor, cond_mask: &Tensor) -> Result<Tensor> {
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        t: &Tensor,
+        cond: &Tensor,
+        cond_mask: &Tensor,
+    ) -> Result<Tensor> {
         // 1. embeddings: time ⊕ masked Λ(z)
         let t_emb = self.time_mlp.forward(&sinusoidal_embedding(t, self.dim)?)?;
         let c_emb = self.cond_mlp.forward(cond)?.broadcast_mul(cond_mask)?;
         let emb = Tensor::cat(&[t_emb, c_emb], D::Minus1)?; // (B, 2·dim)
         // 2. down path, keeping skips
-        let mut h = x.transpose(1, 2)?.contiguous()?; // (B, D, H)
+        let mut h = x.clone(); // (B, H, D): channels last throughout
         let mut skips = Vec::with_capacity(self.downs.len());
         for level in &self.downs {
             h = level.res2.forward(&level.res1.forward(&h, &emb)?, &emb)?;
             skips.push(h.clone());
             if let Some(down) = &level.down {
-                h = down.forward(&h)?;
+                let (b, l, c) = h.dims3()?;
+                h = down
+                    .forward(&h)?
+                    .reshape((b, l / 2, 2, c))?
+                    .narrow(2, 0, 1)?
+                    .squeeze(2)?;
             }
         }
         // 3. middle
@@ -232,16 +372,20 @@ impl TemporalUnet {
         // 4. up path (the finest skip is unused, as in Diffuser)
         for level in &self.ups {
             let skip = skips.pop().expect("one skip per level: this is a bug");
-            h = Tensor::cat(&[&h, &skip], 1)?;
+            h = Tensor::cat(&[&h, &skip], 2)?;
             h = level.res2.forward(&level.res1.forward(&h, &emb)?, &emb)?;
             if let Some(up) = &level.up {
-                let l = h.dim(2)?;
-                h = up.forward(&h.upsample_nearest1d(2 * l)?)?;
+                // nearest-neighbour ×2 along L, then a k3 conv
+                let (b, l, c) = h.dims3()?;
+                h = up.forward(&h.unsqueeze(2)?.broadcast_as((b, l, 2, c))?.reshape((
+                    b,
+                    2 * l,
+                    c,
+                ))?)?;
             }
         }
         // 5. output
-        let out = self.final_conv.forward(&self.final_block.forward(&h)?)?;
-        out.transpose(1, 2)?.contiguous()
+        self.final_conv.forward(&self.final_block.forward(&h)?)
     }
 }
 
@@ -266,6 +410,57 @@ mod tests {
         let n = store.count(&[""]);
         assert!((55_000_000..62_000_000).contains(&n), "{n}");
         assert!(UNetConfig::default().validate(6).is_err());
+        Ok(())
+    }
+
+    #[test]
+    fn gradients_match_finite_differences_on_a_batch() -> Result<()> {
+        // candle's own conv1d gets the weight gradient wrong for B > 1; ours must not.
+        let store = ParamStore::new(0);
+        let cfg = UNetConfig {
+            dim: 16,
+            dim_mults: vec![1, 2],
+            ..Default::default()
+        };
+        let unet = TemporalUnet::new(2, 4, &cfg, store.var_builder())?;
+        let mut rng = crate::policy::rng::Rng::new(0);
+        let x = Tensor::from_vec(rng.normal_vec(3 * 4 * 2), (3, 4, 2), &Device::Cpu)?;
+        let r = Tensor::from_vec(rng.normal_vec(3 * 4 * 2), (3, 4, 2), &Device::Cpu)?;
+        let z = Tensor::from_vec(rng.normal_vec(12), (3, 4), &Device::Cpu)?;
+        let t = Tensor::new(&[1u32, 5, 9], &Device::Cpu)?;
+        let m = Tensor::ones((3, 1), DType::F32, &Device::Cpu)?;
+        let loss = || {
+            unet.forward(&x, &t, &z, &m)?
+                .mul(&r)?
+                .sum_all()?
+                .to_scalar::<f32>()
+        };
+        let grads = unet
+            .forward(&x, &t, &z, &m)?
+            .mul(&r)?
+            .sum_all()?
+            .backward()?;
+        let mut bad = Vec::new();
+        for (name, var) in store.vars_with_prefix(&[""]) {
+            let g = grads
+                .get(&var)
+                .expect("every weight has a gradient")
+                .flatten_all()?
+                .to_vec1::<f32>()?[0];
+            let w0 = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+            let mut at = |d: f32| -> Result<f32> {
+                let mut w = w0.clone();
+                w[0] += d;
+                var.set(&Tensor::from_vec(w, var.shape(), &Device::Cpu)?)?;
+                loss()
+            };
+            let num = (at(1e-3)? - at(-1e-3)?) / 2e-3;
+            at(0.0)?;
+            if (num - g).abs() > 0.05 * (num.abs() + g.abs()) + 2e-2 {
+                bad.push(format!("{name}: {g} vs {num}"));
+            }
+        }
+        assert!(bad.is_empty(), "{bad:#?}");
         Ok(())
     }
 }

@@ -107,7 +107,11 @@ impl VectorQuantizer {
     fn nearest(&self, x: &Tensor) -> Result<Vec<u32>> {
         let e = self.codebook.as_tensor();
         // ‖x−e‖² = ‖x‖² − 2x·e + ‖e‖²; ‖x‖² does not change the argmin.
-        let d = (e.sqr()?.sum(D::Minus1)?.unsqueeze(0)?.broadcast_sub(&(x.matmul(&e.t()?)? * 2.0)?))?;
+        let d = (e
+            .sqr()?
+            .sum(D::Minus1)?
+            .unsqueeze(0)?
+            .broadcast_sub(&(x.matmul(&e.t()?)? * 2.0)?))?;
         d.argmin(D::Minus1)?.to_vec1::<u32>()
     }
 
@@ -123,15 +127,25 @@ impl VectorQuantizer {
         let idx = Tensor::new(indices.as_slice(), z.device())?;
         let q = self.codebook.as_tensor().index_select(&idx, 0)?.detach(); // (B, d)
         let commitment_loss = ((&x - &q)?.sqr()?.mean_all()? * self.cfg.commitment_weight)?;
-        let q = if train { (&x + (&q - &x)?.detach())? } else { q };
+        let q = if train {
+            (&x + (&q - &x)?.detach())?
+        } else {
+            q
+        };
         let quantized = self.project_out.forward(&q)?;
-        Ok(VqOutput { quantized, indices, commitment_loss, codes_in })
+        Ok(VqOutput {
+            quantized,
+            indices,
+            commitment_loss,
+            codes_in,
+        })
     }
 
     /// The skill vector of code `i` as the planner uses it (`project_out(codebook[i])`).
     pub fn embed_codes(&self, indices: &[u32]) -> Result<Tensor> {
         let idx = Tensor::new(indices, self.codebook.device())?;
-        self.project_out.forward(&self.codebook.as_tensor().index_select(&idx, 0)?)
+        self.project_out
+            .forward(&self.codebook.as_tensor().index_select(&idx, 0)?)
     }
 
     /// k-means (Lloyd, `kmeans_iters` rounds) on one batch; seeds the EMA buffers with the result.
@@ -159,8 +173,10 @@ impl VectorQuantizer {
         let cb = Tensor::from_vec(flat, (n, d), &Device::Cpu)?;
         self.codebook.set(&cb)?;
         self.embed_avg.set(&cb)?;
-        self.cluster_size.set(&Tensor::ones(n, candle_core::DType::F32, &Device::Cpu)?)?;
-        self.initted.set(&Tensor::ones(1, candle_core::DType::F32, &Device::Cpu)?)?;
+        self.cluster_size
+            .set(&Tensor::ones(n, candle_core::DType::F32, &Device::Cpu)?)?;
+        self.initted
+            .set(&Tensor::ones(1, candle_core::DType::F32, &Device::Cpu)?)?;
         Ok(())
     }
 
@@ -169,7 +185,14 @@ impl VectorQuantizer {
         let rows = codes_in.to_vec2::<f32>()?;
         let mut cs = self.cluster_size.as_tensor().to_vec1::<f32>()?;
         let mut ea = self.embed_avg.as_tensor().to_vec2::<f32>()?;
-        let embed = ema_step(&mut cs, &mut ea, &rows, indices, self.cfg.decay as f32, self.cfg.eps as f32);
+        let embed = ema_step(
+            &mut cs,
+            &mut ea,
+            &rows,
+            indices,
+            self.cfg.decay as f32,
+            self.cfg.eps as f32,
+        );
         let mut embed = embed;
         if self.cfg.dead_code_threshold > 0.0 {
             for k in 0..cs.len() {
@@ -182,16 +205,21 @@ impl VectorQuantizer {
             }
         }
         let (n, d) = (cs.len(), ea[0].len());
-        self.cluster_size.set(&Tensor::from_vec(cs, n, &Device::Cpu)?)?;
-        self.embed_avg.set(&Tensor::from_vec(ea.concat(), (n, d), &Device::Cpu)?)?;
-        self.codebook.set(&Tensor::from_vec(embed.concat(), (n, d), &Device::Cpu)?)?;
+        self.cluster_size
+            .set(&Tensor::from_vec(cs, n, &Device::Cpu)?)?;
+        self.embed_avg
+            .set(&Tensor::from_vec(ea.concat(), (n, d), &Device::Cpu)?)?;
+        self.codebook
+            .set(&Tensor::from_vec(embed.concat(), (n, d), &Device::Cpu)?)?;
         Ok(())
     }
 }
 
 fn nearest_row(r: &[f32], centers: &[Vec<f32>]) -> usize {
     let dist = |c: &Vec<f32>| c.iter().zip(r).map(|(a, b)| (a - b) * (a - b)).sum::<f32>();
-    (0..centers.len()).min_by(|&a, &b| dist(&centers[a]).total_cmp(&dist(&centers[b]))).unwrap_or(0)
+    (0..centers.len())
+        .min_by(|&a, &b| dist(&centers[a]).total_cmp(&dist(&centers[b])))
+        .unwrap_or(0)
 }
 
 /// The EMA codebook update, on plain vectors:
@@ -211,7 +239,10 @@ pub fn ema_step(
     let mut sums = vec![vec![0f32; d]; k];
     for (r, &i) in rows.iter().zip(indices) {
         counts[i as usize] += 1.0;
-        sums[i as usize].iter_mut().zip(r).for_each(|(s, v)| *s += v);
+        sums[i as usize]
+            .iter_mut()
+            .zip(r)
+            .for_each(|(s, v)| *s += v);
     }
     for i in 0..k {
         cluster_size[i] = decay * cluster_size[i] + (1.0 - decay) * counts[i];
@@ -254,22 +285,45 @@ mod tests {
     #[test]
     fn straight_through_gradient_reaches_the_input() -> Result<()> {
         let store = crate::policy::params::ParamStore::new(3);
-        let cfg = VqConfig { num_codes: 4, code_dim: 2, ..Default::default() };
+        let cfg = VqConfig {
+            num_codes: 4,
+            code_dim: 2,
+            ..Default::default()
+        };
         let vq = VectorQuantizer::new(3, &cfg, store.var_builder())?;
-        let z = Var::new(&[[0.3f32, -1.0, 2.0], [1.0, 0.5, -0.2], [0.0, 0.1, 0.0], [2.0, 2.0, 2.0]], &Device::Cpu)?;
+        let z = Var::new(
+            &[
+                [0.3f32, -1.0, 2.0],
+                [1.0, 0.5, -0.2],
+                [0.0, 0.1, 0.0],
+                [2.0, 2.0, 2.0],
+            ],
+            &Device::Cpu,
+        )?;
         let mut rng = Rng::new(0);
         let out = vq.forward(z.as_tensor(), true, &mut rng)?;
         assert!(vq.is_initialized()?);
         // Gradient of a loss on the quantised output reaches z through project_in (straight-through),
         // and the commitment loss has a gradient too.
         let grads = out.quantized.sum_all()?.backward()?;
-        let g = grads.get(z.as_tensor()).expect("gradient reaches z").abs()?.sum_all()?.to_scalar::<f32>()?;
+        let g = grads
+            .get(z.as_tensor())
+            .expect("gradient reaches z")
+            .abs()?
+            .sum_all()?
+            .to_scalar::<f32>()?;
         assert!(g > 0.0);
         let grads = out.commitment_loss.backward()?;
         assert!(grads.get(z.as_tensor()).is_some());
         // In eval mode there is no path from z through the codes.
         let out = vq.forward(z.as_tensor(), false, &mut rng)?;
-        assert!(out.quantized.sum_all()?.backward()?.get(z.as_tensor()).is_none());
+        assert!(
+            out.quantized
+                .sum_all()?
+                .backward()?
+                .get(z.as_tensor())
+                .is_none()
+        );
         Ok(())
     }
 }

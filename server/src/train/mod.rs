@@ -1,1 +1,10 @@
-//! Training.
+//! Training: the dataset format, latent batches, the optimiser and the loop.
+
+pub mod adamw;
+pub mod batches;
+pub mod config;
+pub mod dataset;
+pub mod trainer;
+
+pub use config::{TrainConfig, TrainFile};
+pub use trainer::{TrainJob, TrainSummary, train};

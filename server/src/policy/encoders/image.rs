@@ -22,7 +22,11 @@ pub struct LorelCnnConfig {
 
 impl Default for LorelCnnConfig {
     fn default() -> Self {
-        Self { height: 64, width: 64, latent_dim: 128 }
+        Self {
+            height: 64,
+            width: 64,
+            latent_dim: 128,
+        }
     }
 }
 
@@ -42,10 +46,24 @@ impl LorelCnn {
         let (mut h, mut w, mut c_in) = (cfg.height, cfg.width, 3);
         let mut convs = Vec::new();
         for (i, (&c, &s)) in CHANNELS.iter().zip(&STRIDES).enumerate() {
-            let conv_cfg = Conv2dConfig { padding: 1, stride: s, ..Default::default() };
-            convs.push(candle_nn::conv2d(c_in, c, 4, conv_cfg, vb.pp(format!("convs.{i}")))?);
+            let conv_cfg = Conv2dConfig {
+                padding: 1,
+                stride: s,
+                ..Default::default()
+            };
+            convs.push(candle_nn::conv2d(
+                c_in,
+                c,
+                4,
+                conv_cfg,
+                vb.pp(format!("convs.{i}")),
+            )?);
             if h + 2 < 4 || w + 2 < 4 {
-                candle_core::bail!("image encoder: {}x{} images are too small", cfg.height, cfg.width);
+                candle_core::bail!(
+                    "image encoder: {}x{} images are too small",
+                    cfg.height,
+                    cfg.width
+                );
             }
             (h, w, c_in) = ((h + 2 - 4) / s + 1, (w + 2 - 4) / s + 1, c);
         }
@@ -60,7 +78,9 @@ impl LorelCnn {
 
     /// `(B, H, W, 3)` u8 → `(B, latent_dim)`.
     pub fn forward_u8(&self, images: &Tensor) -> Result<Tensor> {
-        let x = (images.to_dtype(DType::F32)? / 255.0)?.permute((0, 3, 1, 2))?.contiguous()?;
+        let x = (images.to_dtype(DType::F32)? / 255.0)?
+            .permute((0, 3, 1, 2))?
+            .contiguous()?;
         self.forward(&x)
     }
 }

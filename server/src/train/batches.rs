@@ -1,0 +1,143 @@
+//! The training set in latent space, and random H-window batches drawn from it.
+//!
+//! Every episode becomes normalised latents `T × D` and normalised actions `T × A`. A training
+//! sample is a window starting at step t: the skill predictor's context (the C latents up to t,
+//! pre-padded and masked), the H latents from t (the last one repeated past the episode's end:
+//! a finished demonstration stays where it ended), and the instruction. Inverse dynamics trains
+//! on transition pairs (s_t, s_{t+1}) → a_t.
+
+use crate::policy::rng::Rng;
+use crate::policy::skill_predictor::SkillInputs;
+use candle_core::{Device, Result, Tensor};
+
+/// One episode in latent space.
+pub struct LatentEpisode {
+    /// Normalised latents, `T × D`.
+    pub latents: Vec<f32>,
+    /// Normalised actions, `T × A`.
+    pub actions: Vec<f32>,
+    /// Index into the instruction table.
+    pub instruction: usize,
+    /// T.
+    pub length: usize,
+}
+
+/// The instruction table: every distinct instruction's tokens, padded to the longest.
+pub struct InstructionTable {
+    /// `(U, L, hidden)`.
+    pub tokens: Tensor,
+    /// `(U, L)` u32.
+    pub mask: Tensor,
+}
+
+/// The whole training set.
+pub struct LatentData {
+    /// Episodes.
+    pub episodes: Vec<LatentEpisode>,
+    /// Instructions.
+    pub table: InstructionTable,
+    /// Latent size D.
+    pub latent_dim: usize,
+    /// Action size A.
+    pub action_dim: usize,
+    windows: Vec<(usize, usize)>,
+}
+
+/// One sampled batch.
+pub struct Batch {
+    /// Skill-predictor inputs.
+    pub skill: SkillInputs,
+    /// Clean plans `(B, H, D)`.
+    pub plans: Tensor,
+    /// Current latents of the inverse-dynamics pairs `(B, D)`.
+    pub inv_s: Tensor,
+    /// Next latents `(B, D)`.
+    pub inv_next: Tensor,
+    /// Target actions `(B, A)`.
+    pub inv_actions: Tensor,
+}
+
+impl LatentData {
+    /// Indexes the windows: every (episode, t) with a next step.
+    pub fn new(
+        episodes: Vec<LatentEpisode>,
+        table: InstructionTable,
+        latent_dim: usize,
+        action_dim: usize,
+    ) -> Self {
+        let windows = episodes
+            .iter()
+            .enumerate()
+            .flat_map(|(e, ep)| (0..ep.length.saturating_sub(1)).map(move |t| (e, t)))
+            .collect();
+        Self {
+            episodes,
+            table,
+            latent_dim,
+            action_dim,
+            windows,
+        }
+    }
+
+    /// Number of transitions.
+    pub fn transitions(&self) -> usize {
+        self.windows.len()
+    }
+
+    fn latent(&self, e: usize, t: usize) -> &[f32] {
+        let ep = &self.episodes[e];
+        let t = t.min(ep.length - 1);
+        &ep.latents[t * self.latent_dim..(t + 1) * self.latent_dim]
+    }
+
+    /// Draws `b` windows (and `b` inverse-dynamics pairs) for horizon `h` and context `c`.
+    pub fn sample(&self, b: usize, h: usize, c: usize, rng: &mut Rng) -> Result<Batch> {
+        let dev = Device::Cpu;
+        let (d, a) = (self.latent_dim, self.action_dim);
+        let (mut ctx, mut cmask, mut ts, mut plans, mut inst) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for _ in 0..b {
+            let (e, t) = self.windows[rng.below(self.windows.len())];
+            for j in 0..c {
+                // slot j holds step t − (c − 1) + j
+                match (t + j + 1).checked_sub(c) {
+                    Some(s) => {
+                        ctx.extend_from_slice(self.latent(e, s));
+                        cmask.push(1u32);
+                        ts.push(s as u32);
+                    }
+                    None => {
+                        ctx.extend(std::iter::repeat_n(0f32, d));
+                        cmask.push(0);
+                        ts.push(0);
+                    }
+                }
+            }
+            for k in 0..h {
+                plans.extend_from_slice(self.latent(e, t + k));
+            }
+            inst.push(self.episodes[e].instruction as u32);
+        }
+        let (mut s0, mut s1, mut act) = (Vec::new(), Vec::new(), Vec::new());
+        for _ in 0..b {
+            let (e, t) = self.windows[rng.below(self.windows.len())];
+            s0.extend_from_slice(self.latent(e, t));
+            s1.extend_from_slice(self.latent(e, t + 1));
+            act.extend_from_slice(&self.episodes[e].actions[t * a..(t + 1) * a]);
+        }
+        let idx = Tensor::new(inst.as_slice(), &dev)?;
+        Ok(Batch {
+            skill: SkillInputs {
+                lang: self.table.tokens.index_select(&idx, 0)?,
+                lang_mask: self.table.mask.index_select(&idx, 0)?,
+                states: Tensor::from_vec(ctx, (b, c, d), &dev)?,
+                state_mask: Tensor::from_vec(cmask, (b, c), &dev)?,
+                timesteps: Tensor::from_vec(ts, (b, c), &dev)?,
+            },
+            plans: Tensor::from_vec(plans, (b, h, d), &dev)?,
+            inv_s: Tensor::from_vec(s0, (b, d), &dev)?,
+            inv_next: Tensor::from_vec(s1, (b, d), &dev)?,
+            inv_actions: Tensor::from_vec(act, (b, a), &dev)?,
+        })
+    }
+}

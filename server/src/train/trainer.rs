@@ -1,0 +1,492 @@
+//! The training loop behind `skilldiffuser train`.
+//!
+//! Two optimisers, as in the paper: one on Ψ with L_inv, one on the skill predictor, the
+//! codebook projections and the U-Net with L_VQ + λ·L_diff; the codebook itself follows its EMA.
+//! An EMA copy of the U-Net is what the planner samples with. Everything random draws from the
+//! seeded generator, so the same data, config and seed give the same losses.
+
+use super::adamw::{AdamW, AdamWParams};
+use super::batches::{InstructionTable, LatentData, LatentEpisode};
+use super::config::{TrainConfig, TrainFile, check_against_data};
+use super::dataset::{Dataset, Observations};
+use crate::policy::checkpoint::{self, CheckpointConfig, EncoderIdentity};
+use crate::policy::encoders::{ObservationBatch, ObservationEncoder};
+use crate::policy::language::{ENCODER_NAME, LanguageEncoder};
+use crate::policy::model::{SkillDiffuser, UnetWeights};
+use crate::policy::normalizer::LimitsNormalizer;
+use crate::policy::params::ParamStore;
+use crate::policy::rng::Rng;
+use crate::policy::{ModelConfig, diffusion};
+use anyhow::{Context, bail};
+use candle_core::{DType, Device, Tensor};
+use serde::{Deserialize, Serialize};
+use std::io::{IsTerminal, Write};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// What to train.
+#[derive(Debug, Clone)]
+pub struct TrainJob {
+    /// Dataset directory.
+    pub data: PathBuf,
+    /// Config file (`None`: defaults, shaped by the data).
+    pub config: Option<PathBuf>,
+    /// Checkpoint directory to write.
+    pub out: PathBuf,
+    /// Continue from the checkpoint in `out`.
+    pub resume: bool,
+    /// Override `training.steps`.
+    pub steps: Option<u64>,
+    /// No progress bar or log lines on stderr.
+    pub quiet: bool,
+}
+
+/// Losses of one step.
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize)]
+pub struct StepLosses {
+    /// ε-prediction loss.
+    pub diffusion: f64,
+    /// Commitment loss (weighted).
+    pub commitment: f64,
+    /// Inverse-dynamics loss.
+    pub inverse: f64,
+    /// Distinct codes chosen in the batch.
+    pub codes_used: usize,
+}
+
+/// What a finished training run reports.
+#[derive(Debug, Clone)]
+pub struct TrainSummary {
+    /// Steps taken in total.
+    pub steps: u64,
+    /// Wall time of this run.
+    pub seconds: f64,
+    /// The last step's losses.
+    pub last: StepLosses,
+}
+
+#[derive(Serialize, Deserialize)]
+struct TrainerState {
+    step: u64,
+    rng: [u64; 4],
+    main_t: u64,
+    inverse_t: u64,
+}
+
+fn training_dir(out: &Path) -> PathBuf {
+    out.join("training")
+}
+
+/// Runs a training job to completion, writing checkpoints into `job.out`.
+pub fn train(job: &TrainJob, encoder: &LanguageEncoder) -> anyhow::Result<TrainSummary> {
+    let ds = Dataset::open(&job.data)?;
+    let spec = ds.manifest.spec();
+    let (model_cfg, mut tcfg) = if job.resume {
+        let ck =
+            checkpoint::read_config(&job.out).context("--resume needs a checkpoint in --out")?;
+        check_against_data(&ck.model, &spec)?;
+        (
+            ck.model,
+            serde_json::from_value::<TrainConfig>(ck.training)
+                .context("checkpoint training config")?,
+        )
+    } else {
+        let f = TrainFile::load(job.config.as_deref(), &spec)?;
+        (f.model, f.training)
+    };
+    if let Some(s) = job.steps {
+        tcfg.steps = s;
+    }
+    if encoder.hidden_size() != model_cfg.language.hidden_size {
+        bail!(
+            "language encoder width {} ≠ model.language.hidden_size {}",
+            encoder.hidden_size(),
+            model_cfg.language.hidden_size
+        );
+    }
+    let chosen: Vec<usize> = (0..ds.manifest.episodes.len())
+        .filter(|&i| tcfg.include_failed || ds.manifest.episodes[i].success)
+        .collect();
+    if chosen.is_empty() {
+        bail!(
+            "dataset {} has no successful episodes (set training.include_failed to use failed ones)",
+            job.data.display()
+        );
+    }
+    // 1. instructions → token table
+    let mut instructions: Vec<String> = Vec::new();
+    for &i in &chosen {
+        let s = &ds.manifest.episodes[i].instruction;
+        if !instructions.contains(s) {
+            instructions.push(s.clone());
+        }
+    }
+    let table = instruction_table(encoder, &instructions)?;
+    // 2. latents, statistics, the model
+    let store = ParamStore::new(tcfg.seed);
+    let obs_encoder = ObservationEncoder::new(
+        &model_cfg.observation,
+        store.var_builder().pp("obs_encoder"),
+    )?;
+    let mut raw = Vec::with_capacity(chosen.len());
+    for &i in &chosen {
+        raw.push((
+            encode_episode(&ds, i, &obs_encoder, &model_cfg)?,
+            ds.actions(i)?,
+        ));
+    }
+    let (d, a) = (model_cfg.observation.latent_dim(), model_cfg.action_dim);
+    let (llo, lhi) = LimitsNormalizer::stats(raw.iter().flat_map(|(l, _)| l.chunks(d)), d);
+    let (alo, ahi) = LimitsNormalizer::stats(raw.iter().flat_map(|(_, x)| x.chunks(a)), a);
+    for (name, v) in [
+        ("latent.min", &llo),
+        ("latent.max", &lhi),
+        ("action.min", &alo),
+        ("action.max", &ahi),
+    ] {
+        store.insert(
+            &format!("normalizer.{name}"),
+            &Tensor::new(v.as_slice(), &Device::Cpu)?,
+        )?;
+    }
+    let model = SkillDiffuser::new(store.var_builder(), &model_cfg, UnetWeights::Trained)?;
+    for (name, var) in store.vars_with_prefix(&["unet."]) {
+        store.insert(&format!("ema_{name}"), var.as_tensor())?;
+    }
+    let episodes = chosen
+        .iter()
+        .zip(raw)
+        .map(|(&i, (l, x))| LatentEpisode {
+            latents: l
+                .chunks(d)
+                .flat_map(|r| model.latent_norm.normalize_vec(r))
+                .collect(),
+            actions: x
+                .chunks(a)
+                .flat_map(|r| model.action_norm.normalize_vec(r))
+                .collect(),
+            instruction: instructions
+                .iter()
+                .position(|s| *s == ds.manifest.episodes[i].instruction)
+                .expect("listed above"),
+            length: ds.manifest.episodes[i].length,
+        })
+        .collect();
+    let data = LatentData::new(episodes, table, d, a);
+    if data.transitions() == 0 {
+        bail!(
+            "dataset {} has no episode with at least 2 steps",
+            job.data.display()
+        );
+    }
+    // 3. optimisers and state
+    let params = |lr| AdamWParams {
+        lr,
+        beta1: 0.9,
+        beta2: 0.999,
+        eps: 1e-8,
+        weight_decay: tcfg.weight_decay,
+    };
+    let mut main_opt = AdamW::new(
+        store.vars_with_prefix(&[
+            "skill_predictor.",
+            "vq.project_in.",
+            "vq.project_out.",
+            "unet.",
+        ]),
+        params(tcfg.lr),
+    )?;
+    let mut inv_opt = AdamW::new(
+        store.vars_with_prefix(&["inverse_dynamics."]),
+        params(tcfg.inverse_lr),
+    )?;
+    let mut rng = Rng::new(tcfg.seed ^ 0x5EED);
+    let mut step = 0u64;
+    let tdir = training_dir(&job.out);
+    if job.resume {
+        store.load(&checkpoint::weights_path(&job.out), &[])?;
+        main_opt.load(&tdir.join("optimizer-main.safetensors"))?;
+        inv_opt.load(&tdir.join("optimizer-inverse.safetensors"))?;
+        let st: TrainerState =
+            serde_json::from_str(&std::fs::read_to_string(tdir.join("state.json"))?)?;
+        (step, rng, main_opt.t, inv_opt.t) =
+            (st.step, Rng::from_state(st.rng), st.main_t, st.inverse_t);
+    }
+    std::fs::create_dir_all(&tdir)?;
+    let meta = CheckpointMeta {
+        model: &model_cfg,
+        training: &tcfg,
+        spec: &spec,
+        fingerprint: ds.fingerprint(),
+        encoder,
+        instructions: &instructions,
+    };
+    // 4. the loop
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(tdir.join("log.jsonl"))?;
+    let progress = Progress::new(tcfg.steps, step, job.quiet);
+    let started = Instant::now();
+    let mut last = StepLosses::default();
+    while step < tcfg.steps {
+        let lr_scale = ((step + 1) as f64 / tcfg.warmup_steps.max(1) as f64).min(1.0);
+        main_opt.params.lr = tcfg.lr * lr_scale;
+        last = train_step(&model, &data, &tcfg, &mut main_opt, &mut inv_opt, &mut rng)?;
+        step += 1;
+        if step % tcfg.ema_every == 0 || step == tcfg.steps {
+            update_ema(
+                &store,
+                if step < tcfg.ema_start {
+                    0.0
+                } else {
+                    tcfg.ema_decay
+                },
+            )?;
+        }
+        if step % tcfg.log_every == 0 || step == tcfg.steps {
+            let line = serde_json::json!({"step": step, "loss_diffusion": last.diffusion, "loss_commitment": last.commitment,
+                "loss_inverse": last.inverse, "codes_used": last.codes_used, "lr": main_opt.params.lr,
+                "elapsed_s": started.elapsed().as_secs_f64()});
+            writeln!(log, "{line}")?;
+            progress.log(step, &last);
+        }
+        progress.tick(step, &last);
+        if (tcfg.checkpoint_every > 0 && step % tcfg.checkpoint_every == 0) || step == tcfg.steps {
+            save_all(&job.out, &meta, &store, &main_opt, &inv_opt, step, &rng)?;
+        }
+    }
+    progress.finish();
+    Ok(TrainSummary {
+        steps: step,
+        seconds: started.elapsed().as_secs_f64(),
+        last,
+    })
+}
+
+fn train_step(
+    model: &SkillDiffuser,
+    data: &LatentData,
+    tcfg: &TrainConfig,
+    main_opt: &mut AdamW,
+    inv_opt: &mut AdamW,
+    rng: &mut Rng,
+) -> anyhow::Result<StepLosses> {
+    let cfg = &model.cfg;
+    let batch = data.sample(
+        tcfg.batch_size,
+        cfg.horizon,
+        cfg.skill_predictor.context,
+        rng,
+    )?;
+    // 1. skills → codes (straight-through) → L_VQ + λ·L_diff
+    let z = model.skill_predictor.forward(&batch.skill, Some(rng))?;
+    let vq = model.vq.forward(&z, true, rng)?;
+    let diff = diffusion::training_loss(
+        &model.unet,
+        &model.schedule,
+        &cfg.diffusion,
+        &batch.plans,
+        &vq.quantized,
+        rng,
+    )?;
+    let loss = (&vq.commitment_loss + (&diff * tcfg.diffusion_loss_weight)?)?;
+    let (l_diff, l_commit) = (
+        diff.to_scalar::<f32>()? as f64,
+        vq.commitment_loss.to_scalar::<f32>()? as f64,
+    );
+    if !l_diff.is_finite() || !l_commit.is_finite() {
+        bail!(
+            "training diverged: diffusion loss {l_diff}, commitment loss {l_commit} (lower training.lr?)"
+        );
+    }
+    main_opt.step(&loss.backward()?, tcfg.grad_clip)?;
+    model.vq.ema_update(&vq.codes_in, &vq.indices, rng)?;
+    // 2. inverse dynamics on ground-truth transitions
+    let pred = model
+        .inverse_dynamics
+        .forward(&batch.inv_s, &batch.inv_next)?;
+    let inv = (pred - &batch.inv_actions)?.sqr()?.mean_all()?;
+    inv_opt.step(&inv.backward()?, 0.0)?;
+    let mut codes = vq.indices.clone();
+    codes.sort_unstable();
+    codes.dedup();
+    Ok(StepLosses {
+        diffusion: l_diff,
+        commitment: l_commit,
+        inverse: inv.to_scalar::<f32>()? as f64,
+        codes_used: codes.len(),
+    })
+}
+
+/// `ema ← decay·ema + (1 − decay)·w` for every U-Net weight (decay 0: a copy).
+fn update_ema(store: &ParamStore, decay: f64) -> anyhow::Result<()> {
+    for (name, var) in store.vars_with_prefix(&["unet."]) {
+        let ema = store
+            .get(&format!("ema_{name}"))
+            .expect("EMA created with the model: this is a bug");
+        let v = ((ema.as_tensor() * decay)? + (var.as_tensor() * (1.0 - decay))?)?;
+        ema.set(&v)?;
+    }
+    Ok(())
+}
+
+fn instruction_table(
+    encoder: &LanguageEncoder,
+    instructions: &[String],
+) -> anyhow::Result<InstructionTable> {
+    let embs = instructions
+        .iter()
+        .map(|s| encoder.encode(s))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let l = embs
+        .iter()
+        .map(|e| e.tokens.dim(0))
+        .collect::<candle_core::Result<Vec<_>>>()?
+        .into_iter()
+        .max()
+        .unwrap_or(1);
+    let mut tokens = Vec::new();
+    let mut mask = Vec::new();
+    for e in &embs {
+        let n = e.tokens.dim(0)?;
+        tokens.push(e.tokens.pad_with_zeros(0, 0, l - n)?);
+        mask.extend((0..l).map(|i| u32::from(i < n)));
+    }
+    Ok(InstructionTable {
+        tokens: Tensor::stack(&tokens, 0)?,
+        mask: Tensor::from_vec(mask, (embs.len(), l), &Device::Cpu)?,
+    })
+}
+
+/// Raw latents `T × D` of episode `i` (images go through the frozen encoder in chunks).
+fn encode_episode(
+    ds: &Dataset,
+    i: usize,
+    enc: &ObservationEncoder,
+    cfg: &ModelConfig,
+) -> anyhow::Result<Vec<f32>> {
+    let t = ds.manifest.episodes[i].length;
+    Ok(match ds.observations(i)? {
+        Observations::State(v) => v,
+        Observations::Image(bytes) => {
+            let shape = cfg.observation.shape();
+            let frame = shape.iter().product::<usize>();
+            let mut out = Vec::new();
+            for chunk in bytes.chunks(frame * 64) {
+                let n = chunk.len() / frame;
+                let x = Tensor::from_vec(chunk.to_vec(), (n, shape[0], shape[1], 3), &Device::Cpu)?;
+                out.extend(
+                    enc.encode(&ObservationBatch::Image(x))?
+                        .to_dtype(DType::F32)?
+                        .flatten_all()?
+                        .to_vec1::<f32>()?,
+                );
+            }
+            debug_assert_eq!(out.len(), t * cfg.observation.latent_dim());
+            out
+        }
+    })
+}
+
+struct CheckpointMeta<'a> {
+    model: &'a ModelConfig,
+    training: &'a TrainConfig,
+    spec: &'a crate::policy::spec::DataSpec,
+    fingerprint: &'a str,
+    encoder: &'a LanguageEncoder,
+    instructions: &'a [String],
+}
+
+fn save_all(
+    out: &Path,
+    m: &CheckpointMeta,
+    store: &ParamStore,
+    main: &AdamW,
+    inv: &AdamW,
+    step: u64,
+    rng: &Rng,
+) -> anyhow::Result<()> {
+    let cfg = CheckpointConfig {
+        format_version: checkpoint::FORMAT_VERSION,
+        model: m.model.clone(),
+        training: serde_json::to_value(m.training)?,
+        data: m.spec.clone(),
+        dataset_fingerprint: m.fingerprint.to_owned(),
+        code_revision: option_env!("SKILLDIFFUSER_GIT_REV")
+            .unwrap_or("unknown")
+            .to_owned(),
+        language_encoder: EncoderIdentity {
+            name: ENCODER_NAME.into(),
+            sha256: m.encoder.sha256().to_owned(),
+        },
+        steps: step,
+        instructions: m.instructions.to_vec(),
+    };
+    checkpoint::save(out, &cfg, store)?;
+    let tdir = training_dir(out);
+    main.save(&tdir.join("optimizer-main.safetensors"))?;
+    inv.save(&tdir.join("optimizer-inverse.safetensors"))?;
+    let st = TrainerState {
+        step,
+        rng: rng.state(),
+        main_t: main.t,
+        inverse_t: inv.t,
+    };
+    std::fs::write(tdir.join("state.json"), serde_json::to_string(&st)?)?;
+    Ok(())
+}
+
+/// A progress bar on a terminal, periodic log lines otherwise.
+struct Progress {
+    bar: Option<indicatif::ProgressBar>,
+    lines: bool,
+}
+
+impl Progress {
+    fn new(total: u64, start: u64, quiet: bool) -> Self {
+        let tty = std::io::stderr().is_terminal();
+        let bar = (!quiet && tty).then(|| {
+            let b = indicatif::ProgressBar::new(total);
+            b.set_style(
+                indicatif::ProgressStyle::with_template(
+                    "{bar:30} {pos}/{len} [{elapsed_precise}<{eta_precise}] {msg}",
+                )
+                .expect("valid template"),
+            );
+            b.set_position(start);
+            b
+        });
+        Self {
+            bar,
+            lines: !quiet && !tty,
+        }
+    }
+
+    fn tick(&self, step: u64, l: &StepLosses) {
+        if let Some(b) = &self.bar {
+            b.set_position(step);
+            if step % 10 == 0 {
+                b.set_message(format!(
+                    "diff {:.4} commit {:.4} inv {:.4} codes {}",
+                    l.diffusion, l.commitment, l.inverse, l.codes_used
+                ));
+            }
+        }
+    }
+
+    fn log(&self, step: u64, l: &StepLosses) {
+        if self.lines {
+            eprintln!(
+                "step {step}: diff {:.4} commit {:.4} inv {:.4} codes {}",
+                l.diffusion, l.commitment, l.inverse, l.codes_used
+            );
+        }
+    }
+
+    fn finish(&self) {
+        if let Some(b) = &self.bar {
+            b.finish();
+        }
+    }
+}

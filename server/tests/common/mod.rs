@@ -1,0 +1,89 @@
+//! Shared test helpers: the language encoder and a tiny synthetic "left / right" task.
+#![allow(dead_code)]
+
+use skilldiffuser::policy::language::{LanguageEncoder, default_dir};
+use skilldiffuser::policy::spec::{ActionSpec, ObservationSpec};
+use skilldiffuser::train::dataset::{self, EpisodeData, EpisodeMeta, Observations};
+use std::path::Path;
+use std::sync::{Arc, OnceLock};
+
+/// The installed encoder (`bash scripts/setup-encoder.sh`), loaded once per test binary.
+pub fn encoder() -> Arc<LanguageEncoder> {
+    static ENC: OnceLock<Arc<LanguageEncoder>> = OnceLock::new();
+    ENC.get_or_init(|| {
+        Arc::new(
+            LanguageEncoder::load(&default_dir(), 64)
+                .expect("run `bash scripts/setup-encoder.sh` first"),
+        )
+    })
+    .clone()
+}
+
+pub const LEFT: &str = "move the point to the left";
+pub const RIGHT: &str = "move the point to the right";
+
+/// A 2-d point that starts anywhere on x ∈ [−0.5, 0.5]; "left" episodes push x by −1 per step
+/// (0.1 units), "right" ones by +1. Both directions pass through every state, so only the
+/// instruction tells which action to take.
+pub fn write_left_right(dir: &Path, episodes_per_side: usize, len: usize) {
+    let mut eps = Vec::new();
+    let mut rng = skilldiffuser::policy::rng::Rng::new(11);
+    for e in 0..2 * episodes_per_side {
+        let dir_x = if e % 2 == 0 { -1.0f32 } else { 1.0 };
+        let (mut x, mut y) = ((rng.uniform() - 0.5) as f32, 0.0f32);
+        let (mut obs, mut act) = (Vec::new(), Vec::new());
+        for _ in 0..len {
+            obs.extend([x, y]);
+            let a = [dir_x, 0.0];
+            act.extend(a);
+            x += 0.1 * a[0];
+            y += 0.1 * a[1];
+        }
+        eps.push(EpisodeData {
+            meta: EpisodeMeta {
+                shard: 0,
+                key: String::new(),
+                instruction: if dir_x < 0.0 {
+                    LEFT.into()
+                } else {
+                    RIGHT.into()
+                },
+                task: if dir_x < 0.0 {
+                    "left".into()
+                } else {
+                    "right".into()
+                },
+                length: len,
+                success: true,
+            },
+            observations: Observations::State(obs),
+            actions: act,
+        });
+    }
+    let obs = ObservationSpec {
+        kind: "state".into(),
+        shape: vec![2],
+        dtype: "float32".into(),
+    };
+    let act = ActionSpec {
+        shape: vec![2],
+        dtype: "float32".into(),
+        low: vec![-1.0, -1.0],
+        high: vec![1.0, 1.0],
+    };
+    dataset::write(dir, "synthetic", obs, act, eps).expect("writing the synthetic dataset");
+}
+
+/// A config small enough to train in seconds.
+pub const TINY_CONFIG: &str = r#"{
+  "model": {
+    "horizon": 4, "replan_every": 3,
+    "skill_predictor": {"dim": 32, "heads": 4, "mlp_dim": 64, "context": 4, "skill_dim": 32, "dropout": 0.0},
+    "vq": {"num_codes": 8, "code_dim": 8},
+    "unet": {"dim": 32, "dim_mults": [1, 2], "groups": 8},
+    "diffusion": {"schedule": {"timesteps": 20}, "sampler": {"kind": "ddim", "steps": 10}},
+    "inverse_dynamics": {"hidden_dim": 64}
+  },
+  "training": {"steps": 600, "batch_size": 32, "lr": 1e-3, "warmup_steps": 20, "ema_start": 300,
+               "checkpoint_every": 0, "log_every": 100, "seed": 3}
+}"#;
