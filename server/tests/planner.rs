@@ -106,7 +106,7 @@ fn a_batch_equals_its_episodes_run_one_by_one() {
         let mk = |i: u64| StepInput {
             episode: EpisodeState::new(100 + i),
             observation: Observation::State(vec![0.01 * i as f32, -0.02]),
-            instruction: if i % 2 == 0 {
+            instruction: if i.is_multiple_of(2) {
                 emb_l.clone()
             } else {
                 emb_r.clone()

@@ -160,18 +160,32 @@ fn noise(rngs: &mut [&mut Rng], h: usize, d: usize, scale: f64) -> Result<Tensor
     Tensor::from_vec(v, (b, h, d), &Device::Cpu)
 }
 
+/// The parts of a model that sampling needs.
+#[derive(Clone, Copy)]
+pub struct Denoiser<'a> {
+    /// The ε-model.
+    pub unet: &'a TemporalUnet,
+    /// Its noise schedule.
+    pub schedule: &'a Schedule,
+    /// Guidance, clamping and temperature.
+    pub cfg: &'a DiffusionConfig,
+}
+
 /// Samples plans `(B, H, D)` that start at `current (B, D)`, conditioned on `cond (B, S)`.
 /// Sample b draws all its noise from `rngs[b]`, so a batch equals its samples run alone.
 pub fn sample(
-    unet: &TemporalUnet,
-    schedule: &Schedule,
-    cfg: &DiffusionConfig,
+    den: Denoiser<'_>,
     sampler: Sampler,
     cond: &Tensor,
     current: &Tensor,
     horizon: usize,
     rngs: &mut [&mut Rng],
 ) -> Result<Tensor> {
+    let Denoiser {
+        unet,
+        schedule,
+        cfg,
+    } = den;
     let d = current.dim(1)?;
     let temp = cfg.noise_temperature;
     let mut x = inpaint(&noise(rngs, horizon, d, temp)?, current)?;
@@ -253,9 +267,11 @@ mod tests {
             let run = |seed: u64| -> Result<Vec<Vec<Vec<f32>>>> {
                 let (mut a, mut b) = (Rng::new(seed), Rng::new(seed + 1));
                 sample(
-                    &unet,
-                    &sched,
-                    &cfg,
+                    Denoiser {
+                        unet: &unet,
+                        schedule: &sched,
+                        cfg: &cfg,
+                    },
                     sampler,
                     &cond,
                     &cur,

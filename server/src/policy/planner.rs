@@ -260,9 +260,11 @@ pub fn plan_step(
         let plans = {
             let mut refs: Vec<&mut Rng> = rngs.iter_mut().collect();
             diffusion::sample(
-                &model.unet,
-                &model.schedule,
-                &model.cfg.diffusion,
+                diffusion::Denoiser {
+                    unet: &model.unet,
+                    schedule: &model.schedule,
+                    cfg: &model.cfg.diffusion,
+                },
                 sampler,
                 &vq.quantized,
                 &cur,

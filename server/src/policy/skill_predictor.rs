@@ -153,7 +153,7 @@ impl SkillPredictor {
         cfg: &SkillPredictorConfig,
         vb: VarBuilder,
     ) -> Result<Self> {
-        if cfg.dim % cfg.heads != 0 {
+        if !cfg.dim.is_multiple_of(cfg.heads) {
             candle_core::bail!(
                 "skill_predictor: dim {} not divisible by heads {}",
                 cfg.dim,

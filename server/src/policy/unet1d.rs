@@ -41,19 +41,19 @@ impl UNetConfig {
     /// Checks what the network's shape needs.
     pub fn validate(&self, horizon: usize) -> Result<()> {
         let down = 1usize << self.dim_mults.len().saturating_sub(1);
-        if self.dim_mults.is_empty() || horizon % down != 0 {
+        if self.dim_mults.is_empty() || !horizon.is_multiple_of(down) {
             candle_core::bail!(
                 "unet: horizon {horizon} must be divisible by 2^(levels-1) = {down}"
             );
         }
-        if self.kernel_size % 2 == 0 {
+        if self.kernel_size.is_multiple_of(2) {
             candle_core::bail!("unet: kernel_size must be odd, got {}", self.kernel_size);
         }
         if self
             .dim_mults
             .iter()
-            .any(|m| (self.dim * m) % self.groups != 0)
-            || self.dim % 2 != 0
+            .any(|m| !(self.dim * m).is_multiple_of(self.groups))
+            || !self.dim.is_multiple_of(2)
         {
             candle_core::bail!(
                 "unet: every channel count dim·mult must be divisible by groups {}",
@@ -448,7 +448,7 @@ mod tests {
                 .flatten_all()?
                 .to_vec1::<f32>()?[0];
             let w0 = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
-            let mut at = |d: f32| -> Result<f32> {
+            let at = |d: f32| -> Result<f32> {
                 let mut w = w0.clone();
                 w[0] += d;
                 var.set(&Tensor::from_vec(w, var.shape(), &Device::Cpu)?)?;

@@ -75,7 +75,7 @@ pub struct VectorQuantizer {
 fn buffer(vb: &VarBuilder, shape: impl Into<candle_core::Shape>, name: &str) -> Result<Var> {
     let t = vb.get_with_hints(shape, name, candle_nn::Init::Const(0.0))?;
     // The ParamStore hands back the stored Var's tensor; wrap it so it can be updated in place.
-    Ok(Var::from_tensor(&t)?)
+    Var::from_tensor(&t)
 }
 
 impl VectorQuantizer {

@@ -234,7 +234,7 @@ pub fn train(job: &TrainJob, encoder: &LanguageEncoder) -> anyhow::Result<TrainS
         main_opt.params.lr = tcfg.lr * lr_scale;
         last = train_step(&model, &data, &tcfg, &mut main_opt, &mut inv_opt, &mut rng)?;
         step += 1;
-        if step % tcfg.ema_every == 0 || step == tcfg.steps {
+        if step.is_multiple_of(tcfg.ema_every) || step == tcfg.steps {
             update_ema(
                 &store,
                 if step < tcfg.ema_start {
@@ -244,7 +244,7 @@ pub fn train(job: &TrainJob, encoder: &LanguageEncoder) -> anyhow::Result<TrainS
                 },
             )?;
         }
-        if step % tcfg.log_every == 0 || step == tcfg.steps {
+        if step.is_multiple_of(tcfg.log_every) || step == tcfg.steps {
             let line = serde_json::json!({"step": step, "loss_diffusion": last.diffusion, "loss_commitment": last.commitment,
                 "loss_inverse": last.inverse, "codes_used": last.codes_used, "lr": main_opt.params.lr,
                 "elapsed_s": started.elapsed().as_secs_f64()});
@@ -252,7 +252,9 @@ pub fn train(job: &TrainJob, encoder: &LanguageEncoder) -> anyhow::Result<TrainS
             progress.log(step, &last);
         }
         progress.tick(step, &last);
-        if (tcfg.checkpoint_every > 0 && step % tcfg.checkpoint_every == 0) || step == tcfg.steps {
+        if (tcfg.checkpoint_every > 0 && step.is_multiple_of(tcfg.checkpoint_every))
+            || step == tcfg.steps
+        {
             save_all(&job.out, &meta, &store, &main_opt, &inv_opt, step, &rng)?;
         }
     }
@@ -466,7 +468,7 @@ impl Progress {
     fn tick(&self, step: u64, l: &StepLosses) {
         if let Some(b) = &self.bar {
             b.set_position(step);
-            if step % 10 == 0 {
+            if step.is_multiple_of(10) {
                 b.set_message(format!(
                     "diff {:.4} commit {:.4} inv {:.4} codes {}",
                     l.diffusion, l.commitment, l.inverse, l.codes_used
