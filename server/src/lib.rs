@@ -3,10 +3,12 @@
 //!
 //! - [`policy`]: the method itself, pure candle (see `ARCHITECTURE.md`).
 //! - [`train`]: the dataset reader and the training loop behind `skilldiffuser train`.
+//! - [`serve`]: the gRPC policy server behind `skilldiffuser serve`.
 //! - [`bench`]: the replan timings behind `skilldiffuser bench`.
 
 pub mod bench;
 pub mod policy;
+pub mod serve;
 pub mod train;
 
 /// Every binary that links this crate (the CLI, the tests) allocates with mimalloc: glibc's

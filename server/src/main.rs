@@ -1,8 +1,9 @@
-//! The `skilldiffuser` command: `train`, `bench` (and, with the server, `serve`).
+//! The `skilldiffuser` command: `serve`, `train`, `bench`.
 
 use clap::{Parser, Subcommand};
 use skilldiffuser::bench::BenchArgs;
 use skilldiffuser::policy::language::{LanguageEncoder, default_dir};
+use skilldiffuser::serve::ServeConfig;
 use skilldiffuser::train::{TrainJob, train};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -17,10 +18,86 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Serve a checkpoint over gRPC (health, reflection, Prometheus metrics).
+    Serve(ServeArgs),
     /// Train a model on a dataset written by `skilldiffuser-collect` (see docs/dataset.md).
     Train(TrainArgs),
     /// Time one replan for the default and the paper's network (random weights).
     Bench(BenchArgs),
+}
+
+/// `skilldiffuser serve`.
+#[derive(clap::Args)]
+struct ServeArgs {
+    /// Checkpoint directory (config.json + model.safetensors).
+    #[arg(
+        long,
+        env = "SKILLDIFFUSER_CHECKPOINT",
+        default_value = "models/mt10-state"
+    )]
+    checkpoint: PathBuf,
+    /// gRPC address. Binds loopback unless told otherwise.
+    #[arg(long, env = "SKILLDIFFUSER_ADDR", default_value = "127.0.0.1:50051")]
+    addr: String,
+    /// Prometheus `/metrics` address, or `off`.
+    #[arg(
+        long,
+        env = "SKILLDIFFUSER_METRICS_ADDR",
+        default_value = "127.0.0.1:9090"
+    )]
+    metrics_addr: String,
+    /// Language encoder directory (default: where scripts/setup-encoder.sh installs it).
+    #[arg(long, env = "SKILLDIFFUSER_LANGUAGE_ENCODER")]
+    language_encoder: Option<PathBuf>,
+    /// Most live episodes; StartEpisode beyond it gets RESOURCE_EXHAUSTED.
+    #[arg(long, env = "SKILLDIFFUSER_MAX_EPISODES", default_value_t = 1024)]
+    max_episodes: usize,
+    /// Seconds an idle episode lives before it is evicted.
+    #[arg(long, env = "SKILLDIFFUSER_EPISODE_TTL_SECS", default_value_t = 600.0)]
+    episode_ttl_secs: f64,
+    /// Most episodes computed together in one planner call.
+    #[arg(long, env = "SKILLDIFFUSER_MAX_BATCH_SIZE", default_value_t = 64)]
+    max_batch_size: usize,
+    /// Longest wait, in milliseconds, for concurrent steps to join a batch.
+    #[arg(long, env = "SKILLDIFFUSER_MAX_BATCH_WAIT_MS", default_value_t = 2.0)]
+    max_batch_wait_ms: f64,
+    /// Most requests in flight; beyond it, RESOURCE_EXHAUSTED.
+    #[arg(long, env = "SKILLDIFFUSER_MAX_IN_FLIGHT", default_value_t = 1024)]
+    max_in_flight: usize,
+    /// Longest instruction, in bytes.
+    #[arg(
+        long,
+        env = "SKILLDIFFUSER_MAX_INSTRUCTION_BYTES",
+        default_value_t = 1024
+    )]
+    max_instruction_bytes: usize,
+    /// Largest gRPC message, in bytes.
+    #[arg(long, env = "SKILLDIFFUSER_MAX_MESSAGE_BYTES", default_value_t = 8 << 20)]
+    max_message_bytes: usize,
+    /// Warm-up plans before health reports SERVING.
+    #[arg(long, env = "SKILLDIFFUSER_WARMUP_RUNS", default_value_t = 1)]
+    warmup_runs: usize,
+    /// Seconds in-flight requests and open streams get after SIGTERM/ctrl-c.
+    #[arg(
+        long,
+        env = "SKILLDIFFUSER_SHUTDOWN_GRACE_SECS",
+        default_value_t = 10.0
+    )]
+    shutdown_grace_secs: f64,
+    /// Log format.
+    #[arg(
+        long,
+        env = "SKILLDIFFUSER_LOG_FORMAT",
+        value_enum,
+        default_value = "human"
+    )]
+    log_format: LogFormat,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum LogFormat {
+    Human,
+    Json,
 }
 
 /// `skilldiffuser train`.
@@ -50,8 +127,82 @@ struct TrainArgs {
     quiet: bool,
 }
 
+fn init_logs(format: LogFormat) {
+    let filter =
+        tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()));
+    match format {
+        LogFormat::Human => builder.init(),
+        LogFormat::Json => builder.json().init(),
+    }
+}
+
+/// Resolves on ctrl-c or SIGTERM.
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    tokio::select! { () = ctrl_c => {}, () = term => {} }
+    tracing::info!("shutdown signal received: finishing in-flight requests");
+}
+
+fn serve(a: ServeArgs) -> anyhow::Result<()> {
+    init_logs(a.log_format);
+    if !a.checkpoint.join("config.json").exists() {
+        anyhow::bail!(
+            "no checkpoint at {} — train one with `skilldiffuser train --data DIR --out {}` (see README), \
+             or pass --checkpoint DIR",
+            a.checkpoint.display(),
+            a.checkpoint.display()
+        );
+    }
+    let mut cfg = ServeConfig::new(a.checkpoint, a.language_encoder.unwrap_or_else(default_dir));
+    cfg.max_episodes = a.max_episodes;
+    cfg.episode_ttl = std::time::Duration::from_secs_f64(a.episode_ttl_secs);
+    cfg.max_batch_size = a.max_batch_size;
+    cfg.max_batch_wait = std::time::Duration::from_secs_f64(a.max_batch_wait_ms / 1e3);
+    cfg.max_in_flight = a.max_in_flight;
+    cfg.max_instruction_bytes = a.max_instruction_bytes;
+    cfg.max_message_bytes = a.max_message_bytes;
+    cfg.warmup_runs = a.warmup_runs;
+    cfg.shutdown_grace = std::time::Duration::from_secs_f64(a.shutdown_grace_secs);
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    rt.block_on(async move {
+        let listener = tokio::net::TcpListener::bind(&a.addr)
+            .await
+            .map_err(|e| anyhow::anyhow!("binding {}: {e}", a.addr))?;
+        let metrics = match a.metrics_addr.as_str() {
+            "off" => None,
+            addr => Some(
+                tokio::net::TcpListener::bind(addr)
+                    .await
+                    .map_err(|e| anyhow::anyhow!("binding {addr}: {e}"))?,
+            ),
+        };
+        if let Some(m) = &metrics {
+            tracing::info!(addr = %m.local_addr()?, "metrics at /metrics");
+        }
+        skilldiffuser::serve::serve(listener, metrics, cfg, shutdown_signal()).await
+    })
+}
+
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
+        Command::Serve(a) => serve(a),
         Command::Train(a) => {
             let enc = LanguageEncoder::load(&a.language_encoder.unwrap_or_else(default_dir), 64)?;
             let job = TrainJob {

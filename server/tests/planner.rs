@@ -5,35 +5,10 @@ mod common;
 use skilldiffuser::policy::checkpoint::{self, LoadedModel};
 use skilldiffuser::policy::planner::{EpisodeState, Observation, StepInput, StepOutput, plan_step};
 use skilldiffuser::policy::{Sampler, SkillDiffuser};
-use skilldiffuser::train::{TrainJob, train};
 use std::path::PathBuf;
-use std::sync::OnceLock;
 
-/// Trains the tiny left/right model once per test binary and returns its checkpoint directory.
 fn trained() -> &'static (tempfile::TempDir, PathBuf) {
-    static CK: OnceLock<(tempfile::TempDir, PathBuf)> = OnceLock::new();
-    CK.get_or_init(|| {
-        let tmp = tempfile::tempdir().unwrap();
-        let data = tmp.path().join("data");
-        common::write_left_right(&data, 16, 12);
-        let cfg = tmp.path().join("config.json");
-        std::fs::write(&cfg, common::TINY_CONFIG).unwrap();
-        let out = tmp.path().join("model");
-        let job = TrainJob {
-            data,
-            config: Some(cfg),
-            out: out.clone(),
-            resume: false,
-            steps: None,
-            quiet: true,
-        };
-        let summary = train(&job, &common::encoder()).expect("training");
-        eprintln!(
-            "trained {} steps in {:.1}s: {:?}",
-            summary.steps, summary.seconds, summary.last
-        );
-        (tmp, out)
-    })
+    common::trained()
 }
 
 fn first_steps(

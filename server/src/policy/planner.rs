@@ -57,6 +57,12 @@ impl EpisodeState {
         }
     }
 
+    /// Re-seeds the episode's noise stream from the next replan on.
+    pub fn reseed(&mut self, seed: u64) {
+        self.seed = seed;
+        self.rng = Rng::new(seed);
+    }
+
     /// The plan being followed, if any.
     pub fn plan(&self) -> Option<&Plan> {
         self.plan.as_ref()

@@ -4,8 +4,37 @@
 use skilldiffuser::policy::language::{LanguageEncoder, default_dir};
 use skilldiffuser::policy::spec::{ActionSpec, ObservationSpec};
 use skilldiffuser::train::dataset::{self, EpisodeData, EpisodeMeta, Observations};
+use skilldiffuser::train::{TrainJob, train};
 use std::path::Path;
+use std::path::PathBuf;
 use std::sync::{Arc, OnceLock};
+
+/// Trains the tiny left/right model once per test binary; returns its checkpoint directory.
+pub fn trained() -> &'static (tempfile::TempDir, PathBuf) {
+    static CK: OnceLock<(tempfile::TempDir, PathBuf)> = OnceLock::new();
+    CK.get_or_init(|| {
+        let tmp = tempfile::tempdir().unwrap();
+        let data = tmp.path().join("data");
+        write_left_right(&data, 16, 12);
+        let cfg = tmp.path().join("config.json");
+        std::fs::write(&cfg, TINY_CONFIG).unwrap();
+        let out = tmp.path().join("model");
+        let job = TrainJob {
+            data,
+            config: Some(cfg),
+            out: out.clone(),
+            resume: false,
+            steps: None,
+            quiet: true,
+        };
+        let summary = train(&job, &encoder()).expect("training");
+        eprintln!(
+            "trained {} steps in {:.1}s: {:?}",
+            summary.steps, summary.seconds, summary.last
+        );
+        (tmp, out)
+    })
+}
 
 /// The installed encoder (`bash scripts/setup-encoder.sh`), loaded once per test binary.
 pub fn encoder() -> Arc<LanguageEncoder> {

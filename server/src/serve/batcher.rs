@@ -1,0 +1,85 @@
+//! The batcher: gathers concurrent episode steps into one planner call.
+//!
+//! One task owns the queue. When a step arrives it waits at most `max_wait` for others (or until
+//! `max_batch` are queued), then hands the batch to the model thread. Steps that override the
+//! sampler are batched only with steps of the same sampler. The hand-off channel has room for
+//! one batch, so the next batch forms while the model computes the current one.
+
+use super::backend::{Backend, PlanJob};
+use crate::policy::Sampler;
+use std::collections::VecDeque;
+use std::time::Duration;
+use tokio::sync::mpsc;
+
+/// A queued step with the sampler it needs.
+pub struct Queued {
+    /// The sampler of its replan.
+    pub sampler: Sampler,
+    /// The job.
+    pub job: PlanJob,
+}
+
+/// Handle for submitting steps.
+#[derive(Clone)]
+pub struct Batcher {
+    tx: mpsc::UnboundedSender<Queued>,
+}
+
+impl Batcher {
+    /// Starts the batching task.
+    pub fn spawn(backend: Backend, max_batch: usize, max_wait: Duration) -> Self {
+        let (tx, rx) = mpsc::unbounded_channel();
+        tokio::spawn(run(rx, backend, max_batch.max(1), max_wait));
+        Self { tx }
+    }
+
+    /// Queues one step. (The admission semaphore upstream bounds how many can be queued.)
+    pub fn submit(&self, q: Queued) -> Result<(), super::error::ServeError> {
+        self.tx
+            .send(q)
+            .map_err(|_| super::error::ServeError::Internal("the batcher stopped".into()))
+    }
+}
+
+async fn run(
+    mut rx: mpsc::UnboundedReceiver<Queued>,
+    backend: Backend,
+    max_batch: usize,
+    max_wait: Duration,
+) {
+    let mut pending: VecDeque<Queued> = VecDeque::new();
+    loop {
+        if pending.is_empty() {
+            match rx.recv().await {
+                Some(q) => pending.push_back(q),
+                None => return,
+            }
+        }
+        // Gather for up to `max_wait`, or until a full batch is queued.
+        let deadline = tokio::time::Instant::now() + max_wait;
+        while pending.len() < max_batch {
+            match tokio::time::timeout_at(deadline, rx.recv()).await {
+                Ok(Some(q)) => pending.push_back(q),
+                Ok(None) | Err(_) => break,
+            }
+        }
+        pending.retain(|q| !q.job.reply.is_closed());
+        let Some(first) = pending.front() else {
+            continue;
+        };
+        let sampler = first.sampler;
+        let mut batch = Vec::new();
+        let mut rest = VecDeque::new();
+        for q in pending.drain(..) {
+            if q.sampler == sampler && batch.len() < max_batch {
+                batch.push(q.job);
+            } else {
+                rest.push_back(q);
+            }
+        }
+        pending = rest;
+        if backend.plan(sampler, batch).await.is_err() {
+            return;
+        }
+    }
+}

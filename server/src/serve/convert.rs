@@ -1,0 +1,216 @@
+//! Requests in, validated against the served model's spec; responses out.
+//! Every check names the field it rejects.
+
+use super::backend::{ModelInfo, PlanDone};
+use super::error::ServeError;
+use super::pb;
+use crate::policy::encoders::ObservationConfig;
+use crate::policy::{Observation, Sampler};
+
+/// Limits on what a request may hold.
+#[derive(Debug, Clone)]
+pub struct RequestLimits {
+    /// Longest instruction, in bytes.
+    pub max_instruction_bytes: usize,
+    /// Largest request, bytes.
+    pub max_message_bytes: usize,
+}
+
+/// Checks an instruction's text (its token count is checked when it is encoded).
+pub fn instruction(text: &str, limits: &RequestLimits, field: &str) -> Result<String, ServeError> {
+    let t = text.trim();
+    if t.is_empty() {
+        return Err(ServeError::invalid(field, "is empty"));
+    }
+    if t.len() > limits.max_instruction_bytes {
+        return Err(ServeError::invalid(
+            field,
+            format!(
+                "is {} bytes, at most {} are allowed",
+                t.len(),
+                limits.max_instruction_bytes
+            ),
+        ));
+    }
+    Ok(t.to_owned())
+}
+
+/// The sampler override, if any; DDIM may take at most `max_steps` (the schedule's length).
+pub fn sampler(s: Option<&pb::Sampler>, max_steps: usize) -> Result<Option<Sampler>, ServeError> {
+    Ok(match s.and_then(|s| s.kind.as_ref()) {
+        None => None,
+        Some(pb::sampler::Kind::Ddpm(_)) => Some(Sampler::Ddpm),
+        Some(pb::sampler::Kind::Ddim(d)) => {
+            let steps = d.steps as usize;
+            if steps == 0 || steps > max_steps {
+                return Err(ServeError::invalid(
+                    "sampler.ddim.steps",
+                    format!("must be in 1..={max_steps}, got {steps}"),
+                ));
+            }
+            Some(Sampler::Ddim { steps })
+        }
+    })
+}
+
+/// The observation, checked against the model's observation spec.
+pub fn observation(
+    o: Option<&pb::Observation>,
+    info: &ModelInfo,
+) -> Result<Observation, ServeError> {
+    let kind = o
+        .and_then(|o| o.kind.as_ref())
+        .ok_or_else(|| ServeError::invalid("observation", "is missing"))?;
+    match (&info.config.model.observation, kind) {
+        (ObservationConfig::State { dim }, pb::observation::Kind::State(s)) => {
+            if s.values.len() != *dim {
+                return Err(ServeError::invalid(
+                    "observation.state.values",
+                    format!("has {} values, the model needs {dim}", s.values.len()),
+                ));
+            }
+            if let Some(i) = s.values.iter().position(|v| !v.is_finite()) {
+                return Err(ServeError::invalid(
+                    "observation.state.values",
+                    format!("value {i} is {} (NaN/Inf)", s.values[i]),
+                ));
+            }
+            Ok(Observation::State(s.values.clone()))
+        }
+        (ObservationConfig::Image(c), pb::observation::Kind::Image(img)) => {
+            let (w, h) = (img.width as usize, img.height as usize);
+            if (h, w) != (c.height, c.width) {
+                return Err(ServeError::invalid(
+                    "observation.image",
+                    format!("is {w}x{h}, the model needs {}x{}", c.width, c.height),
+                ));
+            }
+            let rgb = match pb::image::Encoding::try_from(img.encoding) {
+                Ok(pb::image::Encoding::Rgb8) => {
+                    if img.data.len() != w * h * 3 {
+                        return Err(ServeError::invalid(
+                            "observation.image.data",
+                            format!(
+                                "has {} bytes, {w}x{h} RGB8 needs {}",
+                                img.data.len(),
+                                w * h * 3
+                            ),
+                        ));
+                    }
+                    img.data.clone()
+                }
+                Ok(pb::image::Encoding::Png) => decode_png(&img.data, w, h)?,
+                Err(_) => {
+                    return Err(ServeError::invalid(
+                        "observation.image.encoding",
+                        format!("unknown value {}", img.encoding),
+                    ));
+                }
+            };
+            Ok(Observation::Image {
+                height: h,
+                width: w,
+                rgb,
+            })
+        }
+        (cfg, _) => Err(ServeError::invalid(
+            "observation",
+            format!("this model takes {} observations", cfg.kind()),
+        )),
+    }
+}
+
+/// Decodes a PNG to RGB8, refusing anything but a `w×h` 8-bit RGB or RGBA image.
+fn decode_png(data: &[u8], w: usize, h: usize) -> Result<Vec<u8>, ServeError> {
+    let bad = |r: String| ServeError::invalid("observation.image.data", r);
+    let mut dec = png::Decoder::new_with_limits(
+        std::io::Cursor::new(data),
+        png::Limits {
+            bytes: w * h * 4 + 1024,
+        },
+    );
+    dec.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
+    let mut reader = dec
+        .read_info()
+        .map_err(|e| bad(format!("is not a valid PNG: {e}")))?;
+    let (pw, ph) = (reader.info().width as usize, reader.info().height as usize);
+    if (pw, ph) != (w, h) {
+        return Err(bad(format!(
+            "PNG is {pw}x{ph}, but width/height say {w}x{h}"
+        )));
+    }
+    let mut buf = vec![
+        0;
+        reader
+            .output_buffer_size()
+            .ok_or_else(|| bad("PNG too large".into()))?
+    ];
+    let frame = reader
+        .next_frame(&mut buf)
+        .map_err(|e| bad(format!("is not a valid PNG: {e}")))?;
+    let px = &buf[..frame.buffer_size()];
+    match frame.color_type {
+        png::ColorType::Rgb => Ok(px.to_vec()),
+        png::ColorType::Rgba => Ok(px
+            .chunks_exact(4)
+            .flat_map(|p| [p[0], p[1], p[2]])
+            .collect()),
+        png::ColorType::Grayscale => Ok(px.iter().flat_map(|&g| [g, g, g]).collect()),
+        other => Err(bad(format!(
+            "PNG color type {other:?} is not supported (RGB, RGBA or gray)"
+        ))),
+    }
+}
+
+/// The reply to one step.
+pub fn plan_response(
+    id: &str,
+    done: &PlanDone,
+    info: &ModelInfo,
+    seed: u64,
+    total_ns: u64,
+) -> pb::PlanResponse {
+    let cfg = &info.config.model;
+    let o = &done.output;
+    pb::PlanResponse {
+        episode_id: id.to_owned(),
+        action: o.action.clone(),
+        skill: Some(pb::Skill {
+            index: o.skill,
+            replanned: o.replanned,
+        }),
+        planned_latents: Some(pb::Tensor {
+            shape: vec![cfg.horizon as u32, cfg.observation.latent_dim() as u32],
+            data: o.plan.clone(),
+        }),
+        step: o.episode.step - 1,
+        model_id: info.model_id.clone(),
+        checkpoint_sha256: info.sha256.clone(),
+        seed,
+        timing: Some(pb::Timing {
+            queue_ns: done.queue_ns,
+            encode_ns: done.stages.encode_ns,
+            skill_ns: done.stages.skill_ns,
+            denoise_ns: if o.replanned {
+                done.stages.denoise_ns
+            } else {
+                0
+            },
+            inverse_ns: done.stages.inverse_ns,
+            total_ns,
+            batch_size: done.batch_size as u32,
+        }),
+    }
+}
+
+/// A sampler as the API describes it.
+pub fn sampler_to_pb(s: Sampler) -> pb::Sampler {
+    pb::Sampler {
+        kind: Some(match s {
+            Sampler::Ddpm => pb::sampler::Kind::Ddpm(pb::sampler::Ddpm {}),
+            Sampler::Ddim { steps } => pb::sampler::Kind::Ddim(pb::sampler::Ddim {
+                steps: steps as u32,
+            }),
+        }),
+    }
+}

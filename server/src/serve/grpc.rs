@@ -1,0 +1,354 @@
+//! The `skilldiffuser.v1.Policy` service. Handlers are thin: admit, validate (`convert`),
+//! hand the step to the batcher, convert the reply back. Every failure is counted by code.
+
+use super::backend::{Backend, ModelInfo, PlanJob, Readiness};
+use super::batcher::{Batcher, Queued};
+use super::convert::{self, RequestLimits};
+use super::episodes::EpisodeStore;
+use super::error::ServeError;
+use super::metrics::Metrics;
+use super::pb;
+use crate::policy::StepInput;
+use std::pin::Pin;
+use std::sync::Arc;
+use std::time::Instant;
+use tokio::sync::{Semaphore, oneshot};
+use tokio_stream::{Stream, StreamExt};
+use tonic::{Request, Response, Status, Streaming};
+
+/// Everything the handlers share.
+#[derive(Clone)]
+pub struct PolicyService {
+    /// The model thread.
+    pub backend: Backend,
+    /// The batcher in front of it.
+    pub batcher: Batcher,
+    /// The served model, once loaded.
+    pub ready: Readiness,
+    /// Live episodes.
+    pub episodes: Arc<EpisodeStore>,
+    /// Admission control: one permit per request in flight.
+    pub permits: Arc<Semaphore>,
+    /// Its size.
+    pub max_in_flight: usize,
+    /// Request limits.
+    pub limits: RequestLimits,
+    /// Published in `GetPolicyInfo`.
+    pub info_limits: pb::Limits,
+    /// Metrics.
+    pub metrics: Arc<Metrics>,
+}
+
+impl PolicyService {
+    fn info(&self) -> Result<Arc<ModelInfo>, ServeError> {
+        match &*self.ready.borrow() {
+            Some(Ok(info)) => Ok(info.clone()),
+            _ => Err(ServeError::NotReady),
+        }
+    }
+
+    fn admit(&self) -> Result<tokio::sync::OwnedSemaphorePermit, ServeError> {
+        self.permits
+            .clone()
+            .try_acquire_owned()
+            .map_err(|_| ServeError::Overloaded(self.max_in_flight))
+    }
+
+    /// Records the outcome of an RPC.
+    fn finish<T>(
+        &self,
+        rpc: &str,
+        start: Instant,
+        r: Result<T, ServeError>,
+    ) -> Result<Response<T>, Status> {
+        self.metrics
+            .rpc_seconds
+            .with_label_values(&[rpc])
+            .observe(start.elapsed().as_secs_f64());
+        self.metrics.active_episodes.set(self.episodes.len() as i64);
+        r.map(Response::new).map_err(|e| {
+            self.metrics
+                .errors
+                .with_label_values(&[&format!("{:?}", e.code())])
+                .inc();
+            if let ServeError::Internal(msg) = &e {
+                tracing::error!(rpc, error = %msg, "internal error");
+            }
+            e.into()
+        })
+    }
+
+    async fn start(
+        &self,
+        req: pb::StartEpisodeRequest,
+    ) -> Result<pb::StartEpisodeResponse, ServeError> {
+        self.info()?;
+        let text = convert::instruction(&req.instruction, &self.limits, "instruction")?;
+        let id = if req.episode_id.is_empty() {
+            new_id()
+        } else {
+            episode_id(&req.episode_id)?
+        };
+        let seed = req.seed.unwrap_or_else(random_seed);
+        let emb = self.backend.encode(&text).await?;
+        self.episodes.start(&id, text, emb, seed)?;
+        Ok(pb::StartEpisodeResponse {
+            episode_id: id,
+            seed,
+        })
+    }
+
+    /// One step of episode `req.episode_id`.
+    async fn step(
+        &self,
+        req: pb::PlanRequest,
+        started: Instant,
+    ) -> Result<pb::PlanResponse, ServeError> {
+        let info = self.info()?;
+        let _permit = self.admit()?;
+        let size = prost::Message::encoded_len(&req);
+        if size > self.limits.max_message_bytes {
+            return Err(ServeError::invalid(
+                "observation",
+                format!(
+                    "the request is {size} bytes, at most {} are allowed",
+                    self.limits.max_message_bytes
+                ),
+            ));
+        }
+        let id = episode_id(&req.episode_id)?;
+        let observation = convert::observation(req.observation.as_ref(), &info)?;
+        let sampler = convert::sampler(
+            req.sampler.as_ref(),
+            info.config.model.diffusion.schedule.timesteps,
+        )?
+        .unwrap_or(info.config.model.diffusion.sampler);
+        let co = self.episodes.checkout(&id)?;
+        let new_instruction =
+            if req.instruction.is_empty() || req.instruction.trim() == co.instruction {
+                None
+            } else {
+                let text = convert::instruction(&req.instruction, &self.limits, "instruction")?;
+                let emb = self.backend.encode(&text).await?;
+                Some((text, emb))
+            };
+        let mut episode = co
+            .state
+            .clone()
+            .expect("checked out with its state: this is a bug");
+        if let Some(seed) = req.seed {
+            episode.reseed(seed);
+        }
+        let instruction = new_instruction
+            .as_ref()
+            .map_or_else(|| co.embedding.clone(), |(_, e)| e.clone());
+        let (reply, rx) = oneshot::channel();
+        let input = StepInput {
+            episode,
+            observation,
+            instruction,
+            force_replan: req.force_replan || new_instruction.is_some(),
+        };
+        self.batcher.submit(Queued {
+            sampler,
+            job: PlanJob {
+                input,
+                enqueued: Instant::now(),
+                reply,
+            },
+        })?;
+        let done = rx
+            .await
+            .map_err(|_| ServeError::Internal("the model dropped the step".into()))??;
+        let m = &self.metrics;
+        m.batch_size
+            .with_label_values(&[if done.output.replanned {
+                "replan"
+            } else {
+                "step"
+            }])
+            .observe(done.batch_size as f64);
+        m.stage_seconds
+            .with_label_values(&["queue"])
+            .observe(done.queue_ns as f64 * 1e-9);
+        m.stage_seconds
+            .with_label_values(&["encode"])
+            .observe(done.stages.encode_ns as f64 * 1e-9);
+        if done.output.replanned {
+            m.stage_seconds
+                .with_label_values(&["skill"])
+                .observe(done.stages.skill_ns as f64 * 1e-9);
+            m.stage_seconds
+                .with_label_values(&["denoise"])
+                .observe(done.stages.denoise_ns as f64 * 1e-9);
+        }
+        m.stage_seconds
+            .with_label_values(&["inverse"])
+            .observe(done.stages.inverse_ns as f64 * 1e-9);
+        let seed = done.output.episode.seed;
+        let resp =
+            convert::plan_response(&id, &done, &info, seed, started.elapsed().as_nanos() as u64);
+        co.commit(done.output.episode, new_instruction);
+        Ok(resp)
+    }
+}
+
+/// Episode ids: 1..=128 printable ASCII characters.
+fn episode_id(id: &str) -> Result<String, ServeError> {
+    if id.is_empty() || id.len() > 128 || !id.bytes().all(|b| b.is_ascii_graphic()) {
+        return Err(ServeError::invalid(
+            "episode_id",
+            "must be 1-128 printable ASCII characters",
+        ));
+    }
+    Ok(id.to_owned())
+}
+
+fn random_seed() -> u64 {
+    let t = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap_or_default();
+    let mut r = crate::policy::rng::Rng::new(t.as_nanos() as u64 ^ u64::from(std::process::id()));
+    r.next_u64()
+}
+
+fn new_id() -> String {
+    format!("ep-{:016x}", random_seed())
+}
+
+type PlanStreamOut = Pin<Box<dyn Stream<Item = Result<pb::PlanResponse, Status>> + Send + 'static>>;
+
+#[tonic::async_trait]
+impl pb::policy_server::Policy for PolicyService {
+    async fn get_policy_info(
+        &self,
+        _: Request<pb::GetPolicyInfoRequest>,
+    ) -> Result<Response<pb::PolicyInfo>, Status> {
+        let start = Instant::now();
+        let r = self.info().map(|info| {
+            let m = &info.config.model;
+            pb::PolicyInfo {
+                model_id: info.model_id.clone(),
+                checkpoint_sha256: info.sha256.clone(),
+                server_version: env!("CARGO_PKG_VERSION").into(),
+                observation: Some(pb::ObservationSpec {
+                    kind: m.observation.kind().into(),
+                    shape: m.observation.shape().iter().map(|&d| d as u32).collect(),
+                    dtype: if m.observation.kind() == "state" {
+                        "float32"
+                    } else {
+                        "uint8"
+                    }
+                    .into(),
+                }),
+                action: Some(pb::ActionSpec {
+                    dim: m.action_dim as u32,
+                    low: m.action_low.clone(),
+                    high: m.action_high.clone(),
+                }),
+                horizon: m.horizon as u32,
+                replan_every: m.replan_every as u32,
+                num_skills: m.vq.num_codes as u32,
+                diffusion_steps: m.diffusion.schedule.timesteps as u32,
+                default_sampler: Some(convert::sampler_to_pb(m.diffusion.sampler)),
+                guidance_weight: m.diffusion.guidance_weight as f32,
+                language_encoder: info.config.language_encoder.name.clone(),
+                training_instructions: info.config.instructions.clone(),
+                limits: Some(pb::Limits {
+                    max_instruction_tokens: info.max_tokens as u32,
+                    ..self.info_limits
+                }),
+            }
+        });
+        self.finish("GetPolicyInfo", start, r)
+    }
+
+    async fn start_episode(
+        &self,
+        req: Request<pb::StartEpisodeRequest>,
+    ) -> Result<Response<pb::StartEpisodeResponse>, Status> {
+        let start = Instant::now();
+        let r = self.start(req.into_inner()).await;
+        self.finish("StartEpisode", start, r)
+    }
+
+    async fn end_episode(
+        &self,
+        req: Request<pb::EndEpisodeRequest>,
+    ) -> Result<Response<pb::EndEpisodeResponse>, Status> {
+        let start = Instant::now();
+        let r = episode_id(&req.into_inner().episode_id)
+            .and_then(|id| self.episodes.end(&id))
+            .map(|steps| pb::EndEpisodeResponse { steps });
+        self.finish("EndEpisode", start, r)
+    }
+
+    async fn plan(
+        &self,
+        req: Request<pb::PlanRequest>,
+    ) -> Result<Response<pb::PlanResponse>, Status> {
+        let start = Instant::now();
+        let r = self.step(req.into_inner(), start).await;
+        self.finish("Plan", start, r)
+    }
+
+    type PlanStreamStream = PlanStreamOut;
+
+    async fn plan_stream(
+        &self,
+        req: Request<Streaming<pb::PlanRequest>>,
+    ) -> Result<Response<PlanStreamOut>, Status> {
+        let mut inbound = req.into_inner();
+        let svc = self.clone();
+        let (tx, rx) = tokio::sync::mpsc::channel(4);
+        // One task per stream: requests are taken in order and each reply is sent before the
+        // next request is read, so replies come back in order. The episode lives as long as
+        // the stream.
+        tokio::spawn(async move {
+            let mut episode: Option<String> = None;
+            while let Some(msg) = inbound.next().await {
+                let start = Instant::now();
+                let Ok(mut msg) = msg else { break };
+                if episode.is_none() {
+                    let started = svc
+                        .start(pb::StartEpisodeRequest {
+                            episode_id: msg.episode_id.clone(),
+                            instruction: msg.instruction.clone(),
+                            seed: msg.seed,
+                        })
+                        .await;
+                    match started {
+                        Ok(s) => {
+                            msg.episode_id = s.episode_id.clone();
+                            msg.seed = None;
+                            episode = Some(s.episode_id);
+                        }
+                        Err(e) => {
+                            let _ = tx
+                                .send(
+                                    svc.finish::<pb::PlanResponse>("PlanStream", start, Err(e))
+                                        .map(Response::into_inner),
+                                )
+                                .await;
+                            break;
+                        }
+                    }
+                } else {
+                    msg.episode_id = episode.clone().expect("set above");
+                }
+                let r = svc.step(msg, start).await;
+                let reply = svc.finish("PlanStream", start, r).map(Response::into_inner);
+                if tx.send(reply).await.is_err() {
+                    break;
+                }
+            }
+            if let Some(id) = episode {
+                let _ = svc.episodes.end(&id);
+                svc.metrics.active_episodes.set(svc.episodes.len() as i64);
+            }
+        });
+        Ok(Response::new(Box::pin(
+            tokio_stream::wrappers::ReceiverStream::new(rx),
+        )))
+    }
+}

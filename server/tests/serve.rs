@@ -1,0 +1,538 @@
+//! The gRPC server against a real listener on 127.0.0.1:0, with a model trained in the test.
+
+mod common;
+
+use skilldiffuser::serve::pb::policy_client::PolicyClient;
+use skilldiffuser::serve::pb::{self, observation::Kind};
+use skilldiffuser::serve::{ServeConfig, serve};
+use std::time::Duration;
+use tokio::sync::oneshot;
+use tonic::Code;
+use tonic::transport::Channel;
+use tonic_health::pb::health_check_response::ServingStatus;
+use tonic_health::pb::health_client::HealthClient;
+
+struct Server {
+    addr: String,
+    metrics: String,
+    stop: Option<oneshot::Sender<()>>,
+    task: tokio::task::JoinHandle<anyhow::Result<()>>,
+}
+
+impl Server {
+    async fn start(edit: impl FnOnce(&mut ServeConfig)) -> Self {
+        let mut cfg = ServeConfig::new(
+            common::trained().1.clone(),
+            skilldiffuser::policy::language::default_dir(),
+        );
+        edit(&mut cfg);
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let ml = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let (addr, metrics) = (
+            format!("http://{}", listener.local_addr().unwrap()),
+            ml.local_addr().unwrap().to_string(),
+        );
+        let (stop, rx) = oneshot::channel::<()>();
+        let task = tokio::spawn(serve(listener, Some(ml), cfg, async move {
+            let _ = rx.await;
+        }));
+        Self {
+            addr,
+            metrics,
+            stop: Some(stop),
+            task,
+        }
+    }
+
+    async fn client(&self) -> PolicyClient<Channel> {
+        let ch = Channel::from_shared(self.addr.clone())
+            .unwrap()
+            .connect()
+            .await
+            .unwrap();
+        let mut health = HealthClient::new(ch.clone());
+        for _ in 0..600 {
+            let r = health
+                .check(tonic_health::pb::HealthCheckRequest {
+                    service: String::new(),
+                })
+                .await
+                .unwrap();
+            if r.into_inner().status == ServingStatus::Serving as i32 {
+                return PolicyClient::new(ch);
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        panic!("server never became ready");
+    }
+
+    async fn metrics(&self) -> String {
+        use tokio::io::{AsyncReadExt, AsyncWriteExt};
+        let mut s = tokio::net::TcpStream::connect(&self.metrics).await.unwrap();
+        s.write_all(b"GET /metrics HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
+            .await
+            .unwrap();
+        let mut out = String::new();
+        s.read_to_string(&mut out).await.unwrap();
+        out
+    }
+
+    async fn stop(mut self) {
+        self.stop.take().unwrap().send(()).unwrap();
+        self.task.await.unwrap().unwrap();
+    }
+}
+
+fn state(x: f32, y: f32) -> Option<pb::Observation> {
+    Some(pb::Observation {
+        kind: Some(Kind::State(pb::StateVector { values: vec![x, y] })),
+    })
+}
+
+async fn start_episode(
+    c: &mut PolicyClient<Channel>,
+    id: &str,
+    instruction: &str,
+    seed: u64,
+) -> String {
+    let r = c
+        .start_episode(pb::StartEpisodeRequest {
+            episode_id: id.into(),
+            instruction: instruction.into(),
+            seed: Some(seed),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(r.seed, seed);
+    r.episode_id
+}
+
+fn step(id: &str, x: f32) -> pb::PlanRequest {
+    pb::PlanRequest {
+        episode_id: id.into(),
+        observation: state(x, 0.0),
+        ..Default::default()
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn health_turns_serving_after_warmup_and_info_matches_the_checkpoint() {
+    let server = Server::start(|c| c.warmup_runs = 150).await;
+    let ch = Channel::from_shared(server.addr.clone())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut health = HealthClient::new(ch.clone());
+    let mut watch = health
+        .watch(tonic_health::pb::HealthCheckRequest {
+            service: String::new(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let first = watch.message().await.unwrap().unwrap().status;
+    assert_eq!(
+        first,
+        ServingStatus::NotServing as i32,
+        "NOT_SERVING while loading and warming up"
+    );
+    let err = PolicyClient::new(ch.clone())
+        .get_policy_info(pb::GetPolicyInfoRequest {})
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::Unavailable);
+    loop {
+        if watch.message().await.unwrap().unwrap().status == ServingStatus::Serving as i32 {
+            break;
+        }
+    }
+    let info = PolicyClient::new(ch)
+        .get_policy_info(pb::GetPolicyInfoRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    let dir = &common::trained().1;
+    let bytes = std::fs::read(dir.join("model.safetensors")).unwrap();
+    use sha2::Digest;
+    let sha = sha2::Sha256::digest(&bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect::<String>();
+    assert_eq!(info.checkpoint_sha256, sha);
+    assert_eq!(info.model_id, "model");
+    let obs = info.observation.unwrap();
+    assert_eq!(
+        (obs.kind.as_str(), obs.shape, obs.dtype.as_str()),
+        ("state", vec![2], "float32")
+    );
+    assert_eq!(info.action.unwrap().dim, 2);
+    assert_eq!(
+        (
+            info.horizon,
+            info.replan_every,
+            info.num_skills,
+            info.diffusion_steps
+        ),
+        (4, 3, 8, 20)
+    );
+    assert_eq!(info.training_instructions.len(), 2);
+    assert_eq!(info.limits.unwrap().max_instruction_tokens, 64);
+    drop(watch); // an open watch stream would hold graceful shutdown for its grace period
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_episode_from_start_to_end() {
+    let server = Server::start(|_| {}).await;
+    let mut c = server.client().await;
+    let id = start_episode(&mut c, "life", common::RIGHT, 7).await;
+    let mut x = 0.0f32;
+    let mut replans = Vec::new();
+    for k in 0..7u64 {
+        let r = c.plan(step(&id, x)).await.unwrap().into_inner();
+        assert_eq!((r.episode_id.as_str(), r.step, r.seed), ("life", k, 7));
+        assert_eq!(r.action.len(), 2);
+        let lat = r.planned_latents.unwrap();
+        assert_eq!((lat.shape, lat.data.len()), (vec![4, 2], 8));
+        let t = r.timing.unwrap();
+        assert!(t.total_ns >= t.denoise_ns && t.batch_size >= 1);
+        replans.push(r.skill.unwrap().replanned);
+        x += 0.1 * r.action[0];
+    }
+    assert_eq!(replans, [true, false, false, true, false, false, true]);
+    assert!(x > 0.3, "the point moved right: {x}");
+    // Starting anew resets the step count.
+    start_episode(&mut c, "life", common::RIGHT, 7).await;
+    assert_eq!(
+        c.plan(step("life", 0.0)).await.unwrap().into_inner().step,
+        0
+    );
+    assert_eq!(
+        c.end_episode(pb::EndEpisodeRequest {
+            episode_id: id.clone()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .steps,
+        1
+    );
+    assert_eq!(
+        c.plan(step(&id, 0.0)).await.unwrap_err().code(),
+        Code::NotFound
+    );
+    let m = server.metrics().await;
+    assert!(
+        m.contains("skilldiffuser_rpc_duration_seconds_count{rpc=\"Plan\"} 9"),
+        "{m}"
+    );
+    assert!(
+        m.contains("skilldiffuser_errors_total{code=\"NotFound\"} 1"),
+        "{m}"
+    );
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_input_gets_a_precise_status_and_the_server_keeps_serving() {
+    let server = Server::start(|c| {
+        c.max_episodes = 3;
+        c.max_instruction_bytes = 300;
+        c.max_message_bytes = 64 << 10;
+    })
+    .await;
+    let mut c = server.client().await;
+    let id = start_episode(&mut c, "ok", common::LEFT, 1).await;
+    let bad = |obs: Option<pb::Observation>| pb::PlanRequest {
+        episode_id: "ok".into(),
+        observation: obs,
+        ..Default::default()
+    };
+    let image = |n: usize| {
+        Some(pb::Observation {
+            kind: Some(Kind::Image(pb::Image {
+                data: vec![0; n],
+                width: 8,
+                height: 8,
+                encoding: 0,
+            })),
+        })
+    };
+    let huge = Some(pb::Observation {
+        kind: Some(Kind::State(pb::StateVector {
+            values: vec![0.0; 40_000],
+        })),
+    });
+    let cases: Vec<(&str, pb::PlanRequest, Code, &str)> = vec![
+        (
+            "wrong dimension",
+            bad(Some(pb::Observation {
+                kind: Some(Kind::State(pb::StateVector {
+                    values: vec![0.0; 3],
+                })),
+            })),
+            Code::InvalidArgument,
+            "observation.state.values",
+        ),
+        (
+            "NaN",
+            bad(state(f32::NAN, 0.0)),
+            Code::InvalidArgument,
+            "NaN",
+        ),
+        (
+            "infinity",
+            bad(state(0.0, f32::INFINITY)),
+            Code::InvalidArgument,
+            "observation.state.values",
+        ),
+        (
+            "no observation",
+            bad(None),
+            Code::InvalidArgument,
+            "observation",
+        ),
+        (
+            "image to a state model",
+            bad(image(192)),
+            Code::InvalidArgument,
+            "takes state observations",
+        ),
+        (
+            "oversized message",
+            bad(huge),
+            Code::InvalidArgument,
+            "at most 65536",
+        ),
+        (
+            "unknown episode",
+            pb::PlanRequest {
+                episode_id: "nope".into(),
+                observation: state(0.0, 0.0),
+                ..Default::default()
+            },
+            Code::NotFound,
+            "nope",
+        ),
+        (
+            "bad episode id",
+            pb::PlanRequest {
+                episode_id: "a b".into(),
+                observation: state(0.0, 0.0),
+                ..Default::default()
+            },
+            Code::InvalidArgument,
+            "episode_id",
+        ),
+        (
+            "zero DDIM steps",
+            pb::PlanRequest {
+                sampler: Some(pb::Sampler {
+                    kind: Some(pb::sampler::Kind::Ddim(pb::sampler::Ddim { steps: 0 })),
+                }),
+                ..bad(state(0.0, 0.0))
+            },
+            Code::InvalidArgument,
+            "sampler.ddim.steps",
+        ),
+        (
+            "empty new instruction",
+            pb::PlanRequest {
+                instruction: "   x".repeat(200),
+                ..bad(state(0.0, 0.0))
+            },
+            Code::InvalidArgument,
+            "instruction",
+        ),
+    ];
+    for (what, req, code, needle) in cases {
+        let err = c.plan(req).await.unwrap_err();
+        assert_eq!(err.code(), code, "{what}: {}", err.message());
+        assert!(err.message().contains(needle), "{what}: {}", err.message());
+        // The episode is untouched and the server keeps serving.
+        let ok = c
+            .plan(step(&id, 0.0))
+            .await
+            .unwrap_or_else(|e| panic!("after {what}: {e}"));
+        assert!(ok.into_inner().action.iter().all(|a| a.is_finite()));
+    }
+    let start = |instr: &str, id: &str| pb::StartEpisodeRequest {
+        episode_id: id.into(),
+        instruction: instr.into(),
+        seed: None,
+    };
+    for (what, req, needle) in [
+        (
+            "empty instruction",
+            start("  ", "e1"),
+            "instruction: is empty",
+        ),
+        (
+            "instruction over the byte limit",
+            start(&"x".repeat(301), "e2"),
+            "bytes",
+        ),
+        (
+            "instruction over the token limit",
+            start(&"go ".repeat(90), "e3"),
+            "tokens",
+        ),
+    ] {
+        let err = c.start_episode(req).await.unwrap_err();
+        assert_eq!(err.code(), Code::InvalidArgument, "{what}");
+        assert!(err.message().contains(needle), "{what}: {}", err.message());
+    }
+    start_episode(&mut c, "two", common::LEFT, 2).await;
+    start_episode(&mut c, "three", common::LEFT, 3).await;
+    let err = c
+        .start_episode(start(common::LEFT, "four"))
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::ResourceExhausted);
+    assert_eq!(
+        c.plan(step("ok", 0.0))
+            .await
+            .unwrap()
+            .into_inner()
+            .episode_id,
+        "ok"
+    );
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn idle_episodes_are_evicted_and_counted() {
+    let server = Server::start(|c| c.episode_ttl = Duration::from_millis(300)).await;
+    let mut c = server.client().await;
+    start_episode(&mut c, "idle", common::LEFT, 1).await;
+    c.plan(step("idle", 0.0)).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(800)).await;
+    let err = c.plan(step("idle", 0.0)).await.unwrap_err();
+    assert_eq!(err.code(), Code::NotFound);
+    assert!(err.message().contains("evicted"), "{}", err.message());
+    assert!(
+        server
+            .metrics()
+            .await
+            .contains("skilldiffuser_evicted_episodes_total 1")
+    );
+    server.stop().await;
+}
+
+/// Runs `n` episodes for `steps` steps each, concurrently or one after another; returns the
+/// actions of every step and the largest batch any step ran in.
+async fn run_episodes(
+    c: &PolicyClient<Channel>,
+    n: usize,
+    steps: usize,
+    concurrent: bool,
+) -> (Vec<Vec<Vec<f32>>>, u32) {
+    let one = |i: usize| {
+        let mut c = c.clone();
+        async move {
+            let id = format!("{}-{i}", if concurrent { "par" } else { "seq" });
+            let instr = if i.is_multiple_of(2) {
+                common::LEFT
+            } else {
+                common::RIGHT
+            };
+            start_episode(&mut c, &id, instr, 1000 + i as u64).await;
+            let (mut x, mut acts, mut max_batch) = (0.05 * (i % 5) as f32, Vec::new(), 0);
+            for _ in 0..steps {
+                let r = c.plan(step(&id, x)).await.unwrap().into_inner();
+                max_batch = max_batch.max(r.timing.unwrap().batch_size);
+                x += 0.1 * r.action[0];
+                acts.push(r.action);
+            }
+            (acts, max_batch)
+        }
+    };
+    let results: Vec<(Vec<Vec<f32>>, u32)> = if concurrent {
+        let tasks: Vec<_> = (0..n).map(|i| tokio::spawn(one(i))).collect();
+        let mut out = Vec::new();
+        for t in tasks {
+            out.push(t.await.unwrap());
+        }
+        out
+    } else {
+        let mut out = Vec::new();
+        for i in 0..n {
+            out.push(one(i).await);
+        }
+        out
+    };
+    let max = results.iter().map(|r| r.1).max().unwrap_or(0);
+    (results.into_iter().map(|r| r.0).collect(), max)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn batching_is_invisible_32_concurrent_episodes_act_as_if_alone() {
+    let server = Server::start(|c| c.max_batch_wait = Duration::from_millis(5)).await;
+    let c = server.client().await;
+    let (alone, max_alone) = run_episodes(&c, 32, 5, false).await;
+    let (together, max_together) = run_episodes(&c, 32, 5, true).await;
+    assert_eq!(max_alone, 1);
+    assert!(
+        max_together > 1,
+        "concurrent steps were batched (largest batch {max_together})"
+    );
+    for (i, (a, b)) in alone.iter().zip(&together).enumerate() {
+        for (s, (x, y)) in a.iter().zip(b).enumerate() {
+            assert!(
+                x.iter().zip(y).all(|(p, q)| (p - q).abs() < 1e-4),
+                "episode {i} step {s}: {x:?} vs {y:?}"
+            );
+        }
+    }
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stream_is_one_episode_with_replies_in_order() {
+    let server = Server::start(|_| {}).await;
+    let mut c = server.client().await;
+    let first = pb::PlanRequest {
+        episode_id: "s1".into(),
+        instruction: common::RIGHT.into(),
+        seed: Some(5),
+        ..step("", 0.0)
+    };
+    let reqs = std::iter::once(first).chain((1..6).map(|k| step("", 0.02 * k as f32)));
+    let mut replies = c
+        .plan_stream(tokio_stream::iter(reqs))
+        .await
+        .unwrap()
+        .into_inner();
+    let mut steps = Vec::new();
+    while let Some(r) = replies.message().await.unwrap() {
+        assert_eq!((r.episode_id.as_str(), r.seed), ("s1", 5));
+        steps.push(r.step);
+    }
+    assert_eq!(steps, [0, 1, 2, 3, 4, 5]);
+    // The episode ended with its stream.
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let err = c
+        .end_episode(pb::EndEpisodeRequest {
+            episode_id: "s1".into(),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(err.code(), Code::NotFound);
+    // A stream whose first message is bad gets the status and nothing else.
+    let bad = pb::PlanRequest {
+        instruction: String::new(),
+        ..step("s2", 0.0)
+    };
+    let mut replies = c
+        .plan_stream(tokio_stream::iter([bad]))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        replies.message().await.unwrap_err().code(),
+        Code::InvalidArgument
+    );
+    server.stop().await;
+}
