@@ -7,6 +7,7 @@
 //! - [`bench`]: the replan timings behind `skilldiffuser bench`.
 
 pub mod bench;
+pub mod bench_serve;
 pub mod policy;
 pub mod serve;
 pub mod train;

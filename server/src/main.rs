@@ -24,6 +24,8 @@ enum Command {
     Train(TrainArgs),
     /// Time one replan for the default and the paper's network (random weights).
     Bench(BenchArgs),
+    /// Serving latency (step, replan; unary, stream) and batching throughput on loopback.
+    BenchServe(skilldiffuser::bench_serve::BenchServeArgs),
 }
 
 /// `skilldiffuser serve`.
@@ -58,8 +60,9 @@ struct ServeArgs {
     /// Most episodes computed together in one planner call.
     #[arg(long, env = "SKILLDIFFUSER_MAX_BATCH_SIZE", default_value_t = 64)]
     max_batch_size: usize,
-    /// Longest wait, in milliseconds, for concurrent steps to join a batch.
-    #[arg(long, env = "SKILLDIFFUSER_MAX_BATCH_WAIT_MS", default_value_t = 2.0)]
+    /// Extra wait, in milliseconds, for concurrent steps to join a batch. 0: a batch is
+    /// whatever queued while the model computed the previous one (no added latency when idle).
+    #[arg(long, env = "SKILLDIFFUSER_MAX_BATCH_WAIT_MS", default_value_t = 0.0)]
     max_batch_wait_ms: f64,
     /// Most requests in flight; beyond it, RESOURCE_EXHAUSTED.
     #[arg(long, env = "SKILLDIFFUSER_MAX_IN_FLIGHT", default_value_t = 1024)]
@@ -226,6 +229,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Bench(a) => skilldiffuser::bench::run(&a),
+        Command::BenchServe(a) => skilldiffuser::bench_serve::run(&a),
     }
 }
 

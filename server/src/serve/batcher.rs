@@ -1,7 +1,9 @@
 //! The batcher: gathers concurrent episode steps into one planner call.
 //!
-//! One task owns the queue. When a step arrives it waits at most `max_wait` for others (or until
-//! `max_batch` are queued), then hands the batch to the model thread. Steps that override the
+//! One task owns the queue. When a step arrives it takes every step already queued, waits at most
+//! `max_wait` for more (0 by default: under load, a batch is whatever queued while the model
+//! computed the previous one, and an idle server adds no latency), then hands the batch to the
+//! model thread. Steps that override the
 //! sampler are batched only with steps of the same sampler. The hand-off channel has room for
 //! one batch, so the next batch forms while the model computes the current one.
 

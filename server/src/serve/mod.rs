@@ -58,7 +58,7 @@ impl ServeConfig {
             max_episodes: 1024,
             episode_ttl: Duration::from_secs(600),
             max_batch_size: 64,
-            max_batch_wait: Duration::from_millis(2),
+            max_batch_wait: Duration::ZERO,
             max_in_flight: 1024,
             max_instruction_bytes: 1024,
             max_message_bytes: 8 << 20,
@@ -189,14 +189,21 @@ pub async fn serve(
         .max_decoding_message_size(cfg.max_message_bytes.saturating_mul(4))
         .max_encoding_message_size(cfg.max_message_bytes.saturating_mul(4));
     tracing::info!(addr = %listener.local_addr()?, "listening");
+    // Without TCP_NODELAY, Nagle + delayed ACKs add ~40 ms to every unary round trip.
+    let incoming = tokio_stream::StreamExt::map(
+        tokio_stream::wrappers::TcpListenerStream::new(listener),
+        |s| {
+            s.and_then(|s| {
+                s.set_nodelay(true)?;
+                Ok(s)
+            })
+        },
+    );
     let server = tonic::transport::Server::builder()
         .add_service(health)
         .add_service(reflection)
         .add_service(policy)
-        .serve_with_incoming_shutdown(
-            tokio_stream::wrappers::TcpListenerStream::new(listener),
-            stop(),
-        );
+        .serve_with_incoming_shutdown(incoming, stop());
     // Graceful shutdown waits for every open stream; a client that keeps a stream open (a
     // health watch, an idle PlanStream) gets `shutdown_grace`, then is cut off.
     let grace = cfg.shutdown_grace;
