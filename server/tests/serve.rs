@@ -180,7 +180,41 @@ async fn health_turns_serving_after_warmup_and_info_matches_the_checkpoint() {
     assert_eq!(info.training_instructions.len(), 2);
     assert_eq!(info.limits.unwrap().max_instruction_tokens, 64);
     drop(watch); // an open watch stream would hold graceful shutdown for its grace period
+    assert!(
+        reflected_services(&server.addr)
+            .await
+            .contains(&"skilldiffuser.v1.Policy".to_string())
+    );
     server.stop().await;
+}
+
+/// The services the server lists by reflection (v1).
+async fn reflected_services(addr: &str) -> Vec<String> {
+    use tonic_reflection::pb::v1::{
+        ServerReflectionRequest, server_reflection_client::ServerReflectionClient,
+        server_reflection_request::MessageRequest, server_reflection_response::MessageResponse,
+    };
+    let ch = Channel::from_shared(addr.to_owned())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut c = ServerReflectionClient::new(ch);
+    let req = ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(MessageRequest::ListServices(String::new())),
+    };
+    let mut replies = c
+        .server_reflection_info(tokio_stream::iter([req]))
+        .await
+        .unwrap()
+        .into_inner();
+    match replies.message().await.unwrap().unwrap().message_response {
+        Some(MessageResponse::ListServicesResponse(l)) => {
+            l.service.into_iter().map(|s| s.name).collect()
+        }
+        other => panic!("unexpected reflection reply {other:?}"),
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -179,10 +179,14 @@ pub async fn serve(
         }
     });
 
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()?;
+    // Reflection in both versions: grpcurl speaks v1, Python's grpcio-reflection client v1alpha.
+    let reflection = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    let (reflection_v1, reflection_v1alpha) =
+        (reflection().build_v1()?, reflection().build_v1alpha()?);
     // The transport refuses messages over 4× the limit before decoding them (OUT_OF_RANGE);
     // between 1× and 4× the handler answers INVALID_ARGUMENT naming the limit.
     let policy = pb::policy_server::PolicyServer::new(service)
@@ -201,7 +205,8 @@ pub async fn serve(
     );
     let server = tonic::transport::Server::builder()
         .add_service(health)
-        .add_service(reflection)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
         .add_service(policy)
         .serve_with_incoming_shutdown(incoming, stop());
     // Graceful shutdown waits for every open stream; a client that keeps a stream open (a
