@@ -24,6 +24,8 @@ enum Command {
     Train(TrainArgs),
     /// Time one replan for the default and the paper's network (random weights).
     Bench(BenchArgs),
+    /// Exit 0 if the server at --addr reports SERVING (a container health probe).
+    Health(HealthArgs),
     /// Serving latency (step, replan; unary, stream) and batching throughput on loopback.
     BenchServe(skilldiffuser::bench_serve::BenchServeArgs),
 }
@@ -101,6 +103,52 @@ struct ServeArgs {
 enum LogFormat {
     Human,
     Json,
+}
+
+/// `skilldiffuser health`.
+#[derive(clap::Args)]
+struct HealthArgs {
+    /// Server address.
+    #[arg(long, env = "SKILLDIFFUSER_ADDR", default_value = "127.0.0.1:50051")]
+    addr: String,
+    /// Seconds to wait for an answer.
+    #[arg(long, default_value_t = 3.0)]
+    timeout_secs: f64,
+}
+
+fn health(a: HealthArgs) -> anyhow::Result<()> {
+    use tonic_health::pb::{
+        HealthCheckRequest, health_check_response::ServingStatus, health_client::HealthClient,
+    };
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    rt.block_on(async {
+        let timeout = std::time::Duration::from_secs_f64(a.timeout_secs);
+        let ch = tonic::transport::Endpoint::from_shared(format!("http://{}", a.addr))?
+            .connect_timeout(timeout)
+            .timeout(timeout);
+        let mut c = HealthClient::new(
+            ch.connect()
+                .await
+                .map_err(|e| anyhow::anyhow!("{}: {e}", a.addr))?,
+        );
+        let s = c
+            .check(HealthCheckRequest {
+                service: String::new(),
+            })
+            .await?
+            .into_inner()
+            .status;
+        anyhow::ensure!(
+            s == ServingStatus::Serving as i32,
+            "{} is {:?}",
+            a.addr,
+            ServingStatus::try_from(s).unwrap_or(ServingStatus::Unknown)
+        );
+        println!("SERVING");
+        Ok(())
+    })
 }
 
 /// `skilldiffuser train`.
@@ -229,6 +277,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Bench(a) => skilldiffuser::bench::run(&a),
+        Command::Health(a) => health(a),
         Command::BenchServe(a) => skilldiffuser::bench_serve::run(&a),
     }
 }

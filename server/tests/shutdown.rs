@@ -77,6 +77,16 @@ async fn sigterm_finishes_the_in_flight_plan_then_exits_cleanly() {
         }
         tokio::time::sleep(Duration::from_millis(100)).await;
     };
+    let probe = |addr: &str| {
+        Command::new(env!("CARGO_BIN_EXE_skilldiffuser"))
+            .args(["health", "--addr", addr])
+            .output()
+            .unwrap()
+    };
+    assert!(
+        probe(&addr).status.success(),
+        "`skilldiffuser health` says SERVING"
+    );
     let id = c
         .start_episode(pb::StartEpisodeRequest {
             episode_id: "drain".into(),

@@ -1,0 +1,74 @@
+"""Command-line entry points: ``skilldiffuser-collect`` and ``skilldiffuser-eval``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+
+
+def collect_main(argv: list[str] | None = None) -> int:
+    """``skilldiffuser-collect mt10 --out DIR [...]``."""
+    p = argparse.ArgumentParser(prog="skilldiffuser-collect", description=__doc__)
+    sub = p.add_subparsers(dest="suite", required=True)
+    m = sub.add_parser("mt10", help="scripted-expert demonstrations on Meta-World MT10")
+    m.add_argument("--out", type=pathlib.Path, required=True, help="dataset directory to write")
+    m.add_argument("--episodes-per-task", type=int, default=100)
+    m.add_argument("--seed", type=int, default=0, help="benchmark seed of the first 50 goal variations")
+    m.add_argument("--observation", choices=["state", "image"], default="state")
+    m.add_argument("--camera", default="corner")
+    m.add_argument("--size", type=int, default=64, help="image side in pixels")
+    m.add_argument("--workers", type=int, default=2)
+    m.add_argument("--skip-failed", action="store_true",
+                   help="drop failed demonstrations instead of flagging them")
+    m.add_argument("--tasks", nargs="*", default=None, help="subset of MT10 tasks (default: all ten)")
+    a = p.parse_args(argv)
+    from .collect import CollectConfig, collect_mt10  # noqa: PLC0415
+    from .envs.metaworld import MT10_TASKS  # noqa: PLC0415
+
+    cfg = CollectConfig(out=a.out, episodes_per_task=a.episodes_per_task, seed=a.seed,
+                        observation=a.observation, camera=a.camera, size=a.size, workers=a.workers,
+                        skip_failed=a.skip_failed, tasks=tuple(a.tasks or MT10_TASKS))
+    counts = collect_mt10(cfg)
+    print(f"{'task':26s} {'success':>8s} {'failed':>7s} {'steps':>7s}")
+    for t, c in counts.items():
+        print(f"{t:26s} {c['success']:8d} {c['failed']:7d} {c['steps']:7d}")
+    tot = {k: sum(c[k] for c in counts.values()) for k in ("success", "failed", "steps")}
+    print(f"{'total':26s} {tot['success']:8d} {tot['failed']:7d} {tot['steps']:7d}")
+    flagged = " (failed episodes dropped)" if a.skip_failed else " (failed episodes flagged)"
+    print(f"wrote {a.out / 'manifest.json'}{flagged}")
+    return 0
+
+
+def eval_main(argv: list[str] | None = None) -> int:
+    """``skilldiffuser-eval mt10 --server ADDR [...]``."""
+    p = argparse.ArgumentParser(prog="skilldiffuser-eval")
+    sub = p.add_subparsers(dest="suite", required=True)
+    m = sub.add_parser("mt10", help="success rates on Meta-World MT10 against a running server")
+    m.add_argument("--server", default="127.0.0.1:50051")
+    m.add_argument("--episodes", type=int, default=10, help="episodes per task per seed")
+    m.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    m.add_argument("--tasks", nargs="*", default=None)
+    m.add_argument("--workers", type=int, default=2, help="environments stepping in parallel")
+    m.add_argument("--max-steps", type=int, default=500)
+    m.add_argument("--instructions", type=pathlib.Path, help="JSON: task → list of instructions to evaluate")
+    m.add_argument("--stream", action="store_true", help="run episodes over PlanStream")
+    m.add_argument("--ddim-steps", type=int, default=None, help="override the server's sampler with DDIM-k")
+    m.add_argument("--camera", default="corner", help="camera of image observations (image models)")
+    m.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/eval-mt10"),
+                   help="results directory")
+    a = p.parse_args(argv)
+    from .evaluate import EvalConfig, evaluate_mt10  # noqa: PLC0415
+
+    instructions = json.loads(a.instructions.read_text()) if a.instructions else None
+    cfg = EvalConfig(server=a.server, episodes=a.episodes, seeds=tuple(a.seeds),
+                     tasks=tuple(a.tasks) if a.tasks else None, workers=a.workers, max_steps=a.max_steps,
+                     instructions=instructions, stream=a.stream, ddim_steps=a.ddim_steps, out=a.out,
+                     camera=a.camera)
+    evaluate_mt10(cfg)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(collect_main())

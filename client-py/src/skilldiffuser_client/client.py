@@ -1,0 +1,220 @@
+"""The gRPC client: connect, wait for health, read the policy's spec, run episodes."""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import grpc
+import numpy as np
+
+from ._pb import policy_pb2 as pb
+from ._pb import policy_pb2_grpc as rpc
+
+_HEALTH_SERVING = 1
+_TIMINGS = ("queue_ns", "encode_ns", "skill_ns", "denoise_ns", "inverse_ns", "total_ns")
+
+
+@dataclass(frozen=True)
+class PolicyInfo:
+    """What the served model expects and returns (``GetPolicyInfo``)."""
+
+    model_id: str
+    checkpoint_sha256: str
+    observation_kind: str
+    observation_shape: tuple[int, ...]
+    action_dim: int
+    action_low: np.ndarray
+    action_high: np.ndarray
+    horizon: int
+    replan_every: int
+    num_skills: int
+    training_instructions: list[str]
+    raw: pb.PolicyInfo = field(repr=False)
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    """One step's reply. ``planned_latents`` has shape ``(horizon, latent_dim)``."""
+
+    action: np.ndarray
+    skill: int
+    replanned: bool
+    planned_latents: np.ndarray
+    step: int
+    seed: int
+    timing_ns: dict[str, int]
+
+
+def observation_message(obs: np.ndarray) -> pb.Observation:
+    """A state vector ``(D,)`` float or an image ``(H, W, 3)`` uint8, as the API's Observation."""
+    obs = np.asarray(obs)
+    if obs.dtype == np.uint8 and obs.ndim == 3:
+        h, w, _ = obs.shape
+        return pb.Observation(image=pb.Image(data=obs.tobytes(), width=w, height=h))
+    return pb.Observation(state=pb.StateVector(values=obs.astype(np.float32).ravel().tolist()))
+
+
+def _result(r: pb.PlanResponse) -> PlanResult:
+    lat = r.planned_latents
+    t = r.timing
+    return PlanResult(
+        action=np.asarray(r.action, dtype=np.float32),
+        skill=r.skill.index,
+        replanned=r.skill.replanned,
+        planned_latents=np.asarray(lat.data, dtype=np.float32).reshape(tuple(lat.shape)),
+        step=r.step,
+        seed=r.seed,
+        timing_ns={k: getattr(t, k) for k in _TIMINGS},
+    )
+
+
+class Episode:
+    """One episode on the server; use as a context manager (it ends the episode on exit).
+
+    ``stream=True`` runs the episode over one bidirectional ``PlanStream`` (lower per-step latency);
+    otherwise each :meth:`plan` is a unary ``Plan`` call.
+    """
+
+    def __init__(self, client: PolicyClient, instruction: str, seed: int | None, stream: bool,
+                 episode_id: str = ""):
+        self._client = client
+        self.instruction = instruction
+        self.stream = stream
+        self._first = True
+        self._closed = False
+        if stream:
+            self.episode_id = episode_id or f"py-{uuid.uuid4().hex}"
+            self.seed = seed
+            self._requests: queue.Queue = queue.Queue()
+            self._replies = client._stub.PlanStream(iter(self._requests.get, None))
+        else:
+            req = pb.StartEpisodeRequest(episode_id=episode_id, instruction=instruction)
+            if seed is not None:
+                req.seed = seed
+            r = client._stub.StartEpisode(req, timeout=client.timeout)
+            self.episode_id, self.seed = r.episode_id, r.seed
+
+    def plan(self, observation: np.ndarray, *, force_replan: bool = False,
+             ddim_steps: int | None = None) -> PlanResult:
+        """The action for ``observation`` (and the skill and plan behind it)."""
+        req = pb.PlanRequest(episode_id=self.episode_id, observation=observation_message(observation),
+                             force_replan=force_replan)
+        if ddim_steps is not None:
+            req.sampler.ddim.steps = ddim_steps
+        if not self.stream:
+            return _result(self._client._stub.Plan(req, timeout=self._client.timeout))
+        if self._first:
+            req.instruction = self.instruction
+            if self.seed is not None:
+                req.seed = self.seed
+            self._first = False
+        self._requests.put(req)
+        return _result(next(self._replies))
+
+    def close(self) -> None:
+        """Ends the episode on the server; closing again does nothing.
+
+        A stream the server already ended with an error (e.g. ``INVALID_ARGUMENT`` for a bad
+        observation, which was raised by :meth:`plan`) closes quietly.
+        """
+        if self._closed:
+            return
+        self._closed = True
+        if self.stream:
+            self._requests.put(None)
+            try:
+                for _ in self._replies:
+                    pass
+            except grpc.RpcError:
+                pass  # the stream ended with an error that plan() has already raised
+        else:
+            try:
+                self._client._stub.EndEpisode(pb.EndEpisodeRequest(episode_id=self.episode_id),
+                                              timeout=self._client.timeout)
+            except grpc.RpcError as e:
+                if e.code() != grpc.StatusCode.NOT_FOUND:
+                    raise
+
+    def __enter__(self) -> Episode:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class PolicyClient:
+    """A connection to ``skilldiffuser serve``.
+
+    >>> client = PolicyClient("127.0.0.1:50051"); client.wait_ready()
+    >>> with client.episode("open a drawer", seed=0) as ep:
+    ...     result = ep.plan(obs)
+    """
+
+    def __init__(self, address: str = "127.0.0.1:50051", timeout: float | None = 120.0):
+        self.address = address
+        self.timeout = timeout
+        self._channel = grpc.insecure_channel(address,
+                                              options=[("grpc.max_receive_message_length", 64 << 20)])
+        self._stub = rpc.PolicyStub(self._channel)
+        self._lock = threading.Lock()
+
+    def wait_ready(self, timeout: float = 120.0) -> None:
+        """Blocks until the server's health check says SERVING (the model is loaded and warm)."""
+        from grpc_health.v1 import health_pb2, health_pb2_grpc  # noqa: PLC0415
+
+        stub = health_pb2_grpc.HealthStub(self._channel)
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                r = stub.Check(health_pb2.HealthCheckRequest(service=""), timeout=5)
+                if r.status == _HEALTH_SERVING:
+                    return
+            except grpc.RpcError:
+                pass
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"{self.address} was not SERVING after {timeout:.0f} s")
+            time.sleep(0.1)
+
+    def info(self) -> PolicyInfo:
+        """The served model's spec."""
+        r = self._stub.GetPolicyInfo(pb.GetPolicyInfoRequest(), timeout=self.timeout)
+        return PolicyInfo(
+            model_id=r.model_id,
+            checkpoint_sha256=r.checkpoint_sha256,
+            observation_kind=r.observation.kind,
+            observation_shape=tuple(r.observation.shape),
+            action_dim=r.action.dim,
+            action_low=np.asarray(r.action.low, dtype=np.float32),
+            action_high=np.asarray(r.action.high, dtype=np.float32),
+            horizon=r.horizon,
+            replan_every=r.replan_every,
+            num_skills=r.num_skills,
+            training_instructions=list(r.training_instructions),
+            raw=r,
+        )
+
+    def episode(self, instruction: str, seed: int | None = None, *, stream: bool = False,
+                episode_id: str = "") -> Episode:
+        """Starts an episode (use it in a ``with`` block)."""
+        return Episode(self, instruction, seed, stream, episode_id)
+
+    def close(self) -> None:
+        """Closes the channel."""
+        self._channel.close()
+
+    def __enter__(self) -> PolicyClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def iter_plan(ep: Episode, observations: Iterator[np.ndarray]) -> Iterator[PlanResult]:
+    """Plans every observation in turn (convenience for replaying recorded observations)."""
+    for o in observations:
+        yield ep.plan(o)

@@ -1,0 +1,5 @@
+"""Environments the evaluation and collection commands run: Meta-World MT10 (state or image)."""
+
+from .metaworld import MT10_INSTRUCTIONS, MT10_TASKS, Mt10Env, make_mt10
+
+__all__ = ["MT10_INSTRUCTIONS", "MT10_TASKS", "Mt10Env", "make_mt10"]

@@ -1,0 +1,95 @@
+"""The Wilson interval, the summaries, the figures and the server spec check, without a server."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from skilldiffuser_client.client import PolicyInfo
+from skilldiffuser_client.evaluate import _observation, format_table, summarise
+from skilldiffuser_client.plots import instruction_words, skill_heatmap, skill_word_matrix, success_bar_chart
+from skilldiffuser_client.stats import wilson_interval
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def test_wilson_interval():
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+    lo, hi = wilson_interval(5, 10)
+    assert lo == pytest.approx(0.2366, abs=1e-4) and hi == pytest.approx(0.7634, abs=1e-4)
+    assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(0, 10)[1] == pytest.approx(0.2775, abs=1e-4)
+    assert wilson_interval(10, 10)[1] == 1.0 and wilson_interval(10, 10)[0] == pytest.approx(0.7225, abs=1e-4)
+    lo99, hi99 = wilson_interval(5, 10, z=2.576)
+    assert lo99 < lo and hi99 > hi
+    for k in range(21):
+        lo, hi = wilson_interval(k, 20)
+        assert 0.0 <= lo <= k / 20 <= hi <= 1.0
+    with pytest.raises(ValueError):
+        wilson_interval(3, 2)
+
+
+def _records():
+    rows = []
+    for seed in (0, 1):
+        for task, ins, ok, skills in [("reach-v3", "Reach the goal point.", True, [0, 2]),
+                                      ("push-v3", "push the puck", False, [1, 1])]:
+            rows.append(dict(task=task, instruction=ins, seed=seed, episode=0, success=ok and seed == 0,
+                             steps=10 + seed, skills=skills, replan_steps=[0, 3]))
+    return rows
+
+
+def test_summarise():
+    r = summarise(_records(), ["reach-v3", "push-v3"], (0, 1), per_instruction=True)
+    assert r["tasks"]["reach-v3"]["rate"] == 0.5 and r["tasks"]["push-v3"]["rate"] == 0.0
+    assert r["tasks"]["reach-v3"]["per_seed"] == {"0": 1.0, "1": 0.0}
+    assert r["overall"]["rate"] == 0.25 and r["overall"]["n"] == 4 and r["overall"]["successes"] == 1
+    assert r["overall"]["ci"] == list(wilson_interval(1, 4))
+    assert r["overall"]["per_seed"] == {"0": 0.5, "1": 0.0}
+    assert r["overall"]["mean_steps"] == 10.5
+    assert r["instructions"]["push-v3"]["push the puck"]["n"] == 2
+    text = format_table(r)
+    assert "average" in text and "per-seed averages" in text and "reach-v3" in text
+
+
+def test_skill_word_matrix():
+    words = instruction_words("Pick a puck, and place the puck to the goal")
+    assert words == ["pick", "puck", "place", "goal"]
+    m = skill_word_matrix(_records(), num_skills=4)
+    assert m["words"] == ["reach", "goal", "point", "push", "puck"]
+    assert m["skills"] == [0, 1, 2, 3]
+    f = np.array(m["frequency"])
+    assert f.shape == (4, 5)
+    np.testing.assert_allclose(f.sum(axis=0), 1.0)
+    np.testing.assert_allclose(f[:, 0], [0.5, 0.0, 0.5, 0.0])
+    np.testing.assert_allclose(f[:, 3], [0.0, 1.0, 0.0, 0.0])
+    # without num_skills: up to the highest skill seen
+    assert skill_word_matrix(_records())["skills"] == [0, 1, 2]
+
+
+def test_figures(tmp_path):
+    recs = _records()
+    r = summarise(recs, ["reach-v3", "push-v3"], (0, 1), per_instruction=False)
+    assert success_bar_chart(r, tmp_path / "s.png").read_bytes()[:8] == PNG
+    assert skill_heatmap(recs, tmp_path / "k.png", num_skills=8).read_bytes()[:8] == PNG
+    assert skill_heatmap([], tmp_path / "empty.png").read_bytes()[:8] == PNG
+
+
+def _info(kind: str, shape: tuple[int, ...], action_dim: int = 4) -> PolicyInfo:
+    return PolicyInfo(model_id="m", checkpoint_sha256="0" * 64, observation_kind=kind,
+                      observation_shape=shape, action_dim=action_dim,
+                      action_low=-np.ones(action_dim, np.float32),
+                      action_high=np.ones(action_dim, np.float32), horizon=4, replan_every=3, num_skills=8,
+                      training_instructions=[], raw=None)
+
+
+def test_observation_kind_check():
+    assert _observation(_info("state", (39,)), "addr") == ("state", 64)
+    assert _observation(_info("image", (96, 96, 3)), "addr") == ("image", 96)
+    with pytest.raises(RuntimeError, match=r"shape \[40\]; MT10 states have shape \[39\]"):
+        _observation(_info("state", (40,)), "addr")
+    with pytest.raises(RuntimeError, match="square RGB"):
+        _observation(_info("image", (64, 48, 3)), "addr")
+    with pytest.raises(RuntimeError, match="6-d actions"):
+        _observation(_info("state", (39,), action_dim=6), "addr")
+    with pytest.raises(RuntimeError, match="'depth'"):
+        _observation(_info("depth", (39,)), "addr")

@@ -1,0 +1,24 @@
+# The policy server: release binary, the default model and the language encoder's weights.
+# Build from the repository root:  docker build -f docker/server.Dockerfile -t skilldiffuser-server .
+FROM rust:1.95-bookworm AS build
+RUN apt-get update && apt-get install -y --no-install-recommends python3-pip && rm -rf /var/lib/apt/lists/*
+WORKDIR /src
+COPY Cargo.toml Cargo.lock rust-toolchain.toml ./
+COPY proto proto
+COPY server server
+COPY scripts/setup-encoder.sh scripts/setup-encoder.sh
+RUN cargo build --release --locked --bin skilldiffuser
+RUN SKILLDIFFUSER_HOME=/opt/skilldiffuser PIP_BREAK_SYSTEM_PACKAGES=1 bash scripts/setup-encoder.sh
+
+FROM debian:bookworm-slim
+COPY --from=build /src/target/release/skilldiffuser /usr/local/bin/skilldiffuser
+COPY --from=build /opt/skilldiffuser /opt/skilldiffuser
+COPY models/mt10-state/config.json models/mt10-state/model.safetensors /models/mt10-state/
+ENV SKILLDIFFUSER_HOME=/opt/skilldiffuser \
+    SKILLDIFFUSER_CHECKPOINT=/models/mt10-state \
+    SKILLDIFFUSER_ADDR=0.0.0.0:50051 \
+    SKILLDIFFUSER_METRICS_ADDR=0.0.0.0:9090 \
+    RAYON_NUM_THREADS=1
+EXPOSE 50051 9090
+HEALTHCHECK --interval=10s --timeout=5s --start-period=60s CMD ["skilldiffuser", "health", "--addr", "127.0.0.1:50051"]
+ENTRYPOINT ["skilldiffuser", "serve"]
