@@ -53,7 +53,9 @@ def _collect_task(args: tuple[CollectConfig, str]) -> list[tuple[Recorded, np.nd
         obs, state = env.reset(i % 50)
         observations, actions, states, success = [], [], [], False
         while True:
-            action = policy.get_action(state).astype(np.float32)
+            # The scripted experts return actions far outside the action space (up to ~10); the
+            # environment clips them, so the demonstration is the clipped action.
+            action = np.clip(policy.get_action(state), env.action_low, env.action_high).astype(np.float32)
             observations.append(obs)
             states.append(state.astype(np.float32))
             actions.append(action)

@@ -1,6 +1,7 @@
 //! Inverse dynamics Ψ: the action that takes latent s_t to s_{t+1}.
 //!
-//! `[s_t, s_{t+1}] (B, 2·latent_dim) → MLP(ReLU) → a_t (B, action_dim)`, in normalised units.
+//! `[s_t, (s_{t+1} − s_t)/m] (B, 2·latent_dim) → MLP(ReLU) → a_t (B, action_dim)`, normalised
+//! units; the displacement is scaled like the planner's plans (`normalizer.delta`).
 //! The paper writes Ψ([s̃_t, s̃_{t+1}], i_t) with i_t the current observation; our encoders make
 //! the latent the observation's own feature, so the planner closes the loop by feeding the
 //! *observed* current latent as s_t and the *planned* next latent as s_{t+1}.
@@ -53,7 +54,7 @@ impl InverseDynamics {
         Ok(Self { layers })
     }
 
-    /// `s (B, D)`, `s_next (B, D)` → `a (B, A)`.
+    /// `s (B, D)`, normalised displacement to the next latent `(B, D)` → `a (B, A)`.
     pub fn forward(&self, s: &Tensor, s_next: &Tensor) -> Result<Tensor> {
         let mut h = Tensor::cat(&[s, s_next], 1)?;
         for (i, layer) in self.layers.iter().enumerate() {

@@ -1,7 +1,8 @@
 //! The SkillDiffuser model: every module, built from one parameter store.
 //!
 //! Weight names: `obs_encoder.*`, `skill_predictor.*`, `vq.*`, `unet.*` (trained weights),
-//! `ema_unet.*` (their EMA, used for sampling), `inverse_dynamics.*`, `normalizer.{latent,action}.*`.
+//! `ema_unet.*` (their EMA, used for sampling), `inverse_dynamics.*`,
+//! `normalizer.{latent,action,delta}.*`.
 
 use super::config::ModelConfig;
 use super::encoders::ObservationEncoder;
@@ -51,6 +52,9 @@ pub struct SkillDiffuser {
     pub latent_norm: LimitsNormalizer,
     /// Action statistics.
     pub action_norm: LimitsNormalizer,
+    /// Scale of plan displacements: plans are diffused as `(s_{t+k} − s_t) / m` per dimension,
+    /// stored as min = −m, max = +m (see docs/method.md).
+    pub delta_norm: LimitsNormalizer,
     /// Precomputed noise schedule.
     pub schedule: Schedule,
 }
@@ -79,6 +83,7 @@ impl SkillDiffuser {
             )?,
             latent_norm: LimitsNormalizer::new(d, vb.pp("normalizer.latent"))?,
             action_norm: LimitsNormalizer::new(cfg.action_dim, vb.pp("normalizer.action"))?,
+            delta_norm: LimitsNormalizer::new(d, vb.pp("normalizer.delta"))?,
             schedule: Schedule::new(&cfg.diffusion.schedule),
         })
     }

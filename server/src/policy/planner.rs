@@ -4,8 +4,8 @@
 //! `[(new episode state, skill code, planned latents, action)]`. An episode replans when it has
 //! no plan or its plan is `replan_every` steps old: the skill predictor reads the instruction and
 //! the last C observed latents, the codebook picks a skill, and the diffusion model samples H
-//! latents from the current one. Every step (replanning or not) acts closed-loop:
-//! `a = Ψ(observed s_t, planned ŝ_{k+1})`, k = steps since the plan was made. All episodes that
+//! latents from the current one (as displacements from it). Every step (replanning or not) acts
+//! closed-loop: `a = Ψ(observed s_t, planned ŝ_{k+1} − s_t)`, k = steps since the plan was made. All episodes that
 //! replan share one skill-predictor call and one sampling call; each draws its noise from its own
 //! seeded stream, so a batch gives the same plans as its episodes run one by one.
 
@@ -257,11 +257,8 @@ pub fn plan_step(
         let vq = model.vq.forward(&z, false, &mut scratch)?;
         times.skill_ns = t1.elapsed().as_nanos() as u64;
         let t2 = Instant::now();
-        let cur: Vec<f32> = replan
-            .iter()
-            .flat_map(|&i| latents[i].iter().copied())
-            .collect();
-        let cur = Tensor::from_vec(cur, (replan.len(), d), &dev)?;
+        // Plans are displacements from the current latent: index 0 is inpainted with zero.
+        let cur = Tensor::zeros((replan.len(), d), DType::F32, &dev)?;
         let mut rngs: Vec<Rng> = replan.iter().map(|&i| states[i].rng.clone()).collect();
         let plans = {
             let mut refs: Vec<&mut Rng> = rngs.iter_mut().collect();
@@ -282,24 +279,40 @@ pub fn plan_step(
         for (j, &i) in replan.iter().enumerate() {
             let s = &mut states[i];
             s.rng = rngs[j].clone();
+            let absolute = plans[j]
+                .iter()
+                .flat_map(|delta| {
+                    let delta = model.delta_norm.unnormalize_vec(delta);
+                    latents[i]
+                        .iter()
+                        .zip(delta)
+                        .map(|(z, dz)| z + dz)
+                        .collect::<Vec<_>>()
+                })
+                .collect();
             s.plan = Some(Plan {
-                latents: plans[j].concat(),
+                latents: absolute,
                 made_at: s.step,
                 skill: vq.indices[j],
             });
         }
         times.denoise_ns = t2.elapsed().as_nanos() as u64;
     }
-    // 3. act closed-loop from the observed latent toward the next planned one
+    // 3. act closed-loop: Ψ(observed s_t, normalised displacement to the next planned latent)
     let t3 = Instant::now();
     let mut next = Vec::with_capacity(states.len() * d);
-    for s in &states {
+    for (s, z) in states.iter().zip(&latents) {
         let p = s
             .plan
             .as_ref()
             .expect("every episode has a plan after step 2: this is a bug");
         let k = ((s.step - p.made_at) as usize + 1).min(h - 1);
-        next.extend_from_slice(&p.latents[k * d..(k + 1) * d]);
+        let delta: Vec<f32> = p.latents[k * d..(k + 1) * d]
+            .iter()
+            .zip(z)
+            .map(|(a, b)| a - b)
+            .collect();
+        next.extend(model.delta_norm.normalize_vec(&delta));
     }
     let b = states.len();
     let cur = Tensor::from_vec(latents.concat(), (b, d), &dev)?;

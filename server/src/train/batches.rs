@@ -2,9 +2,9 @@
 //!
 //! Every episode becomes normalised latents `T × D` and normalised actions `T × A`. A training
 //! sample is a window starting at step t: the skill predictor's context (the C latents up to t,
-//! pre-padded and masked), the H latents from t (the last one repeated past the episode's end:
-//! a finished demonstration stays where it ended), and the instruction. Inverse dynamics trains
-//! on transition pairs (s_t, s_{t+1}) → a_t.
+//! pre-padded and masked), the H latents from t as scaled displacements from s_t (the last one
+//! repeated past the episode's end: a finished demonstration stays where it ended), and the
+//! instruction. Inverse dynamics trains on (s_t, scaled s_{t+1} − s_t) → a_t.
 
 use crate::policy::rng::Rng;
 use crate::policy::skill_predictor::SkillInputs;
@@ -40,6 +40,8 @@ pub struct LatentData {
     pub latent_dim: usize,
     /// Action size A.
     pub action_dim: usize,
+    /// Per-dimension displacement scale m: plans are `(s_{t+k} − s_t) / m`.
+    pub delta_scale: Vec<f32>,
     windows: Vec<(usize, usize)>,
 }
 
@@ -47,11 +49,11 @@ pub struct LatentData {
 pub struct Batch {
     /// Skill-predictor inputs.
     pub skill: SkillInputs,
-    /// Clean plans `(B, H, D)`.
+    /// Clean plans `(B, H, D)`: scaled displacements from the window's first latent.
     pub plans: Tensor,
     /// Current latents of the inverse-dynamics pairs `(B, D)`.
     pub inv_s: Tensor,
-    /// Next latents `(B, D)`.
+    /// Scaled displacements to the next latents `(B, D)`.
     pub inv_next: Tensor,
     /// Target actions `(B, A)`.
     pub inv_actions: Tensor,
@@ -70,13 +72,41 @@ impl LatentData {
             .enumerate()
             .flat_map(|(e, ep)| (0..ep.length.saturating_sub(1)).map(move |t| (e, t)))
             .collect();
+        let delta_scale = vec![1.0; latent_dim];
         Self {
             episodes,
             table,
             latent_dim,
             action_dim,
+            delta_scale,
             windows,
         }
+    }
+
+    /// The largest |s_{t+k} − s_t| per dimension over every window of `h` latents (1 where a
+    /// dimension never moves), which becomes `normalizer.delta`.
+    pub fn displacement_scale(&self, h: usize) -> Vec<f32> {
+        let mut m = vec![0f32; self.latent_dim];
+        for &(e, t) in &self.windows {
+            let s0 = self.latent(e, t);
+            for k in 1..h {
+                for ((mi, a), b) in m.iter_mut().zip(self.latent(e, t + k)).zip(s0) {
+                    *mi = mi.max((a - b).abs());
+                }
+            }
+        }
+        m.into_iter()
+            .map(|x| if x < 1e-6 { 1.0 } else { x })
+            .collect()
+    }
+
+    /// `(s_{t+k} − s_t) / m`, the k-th latent of the window at t as the planner diffuses it.
+    fn displacement(&self, e: usize, t: usize, k: usize) -> impl Iterator<Item = f32> + '_ {
+        let (a, b) = (self.latent(e, t + k), self.latent(e, t));
+        a.iter()
+            .zip(b)
+            .zip(&self.delta_scale)
+            .map(|((x, y), m)| (x - y) / m)
     }
 
     /// Number of transitions.
@@ -114,7 +144,7 @@ impl LatentData {
                 }
             }
             for k in 0..h {
-                plans.extend_from_slice(self.latent(e, t + k));
+                plans.extend(self.displacement(e, t, k));
             }
             inst.push(self.episodes[e].instruction as u32);
         }
@@ -122,7 +152,7 @@ impl LatentData {
         for _ in 0..b {
             let (e, t) = self.windows[rng.below(self.windows.len())];
             s0.extend_from_slice(self.latent(e, t));
-            s1.extend_from_slice(self.latent(e, t + 1));
+            s1.extend(self.displacement(e, t, 1));
             act.extend_from_slice(&self.episodes[e].actions[t * a..(t + 1) * a]);
         }
         let idx = Tensor::new(inst.as_slice(), &dev)?;

@@ -149,22 +149,23 @@ pub fn train(job: &TrainJob, encoder: &LanguageEncoder) -> anyhow::Result<TrainS
             &Tensor::new(v.as_slice(), &Device::Cpu)?,
         )?;
     }
-    let model = SkillDiffuser::new(store.var_builder(), &model_cfg, UnetWeights::Trained)?;
-    for (name, var) in store.vars_with_prefix(&["unet."]) {
-        store.insert(&format!("ema_{name}"), var.as_tensor())?;
-    }
+    // Normalise with the statistics just computed, before the model (which also needs the
+    // displacement scale, computed from the normalised latents) exists.
+    let norm = |x: &[f32], lo: &[f32], hi: &[f32]| -> Vec<f32> {
+        x.chunks(lo.len())
+            .flat_map(|r| {
+                r.iter()
+                    .zip(lo.iter().zip(hi))
+                    .map(|(v, (l, h))| 2.0 * (v - l) / (h - l) - 1.0)
+            })
+            .collect()
+    };
     let episodes = chosen
         .iter()
         .zip(raw)
         .map(|(&i, (l, x))| LatentEpisode {
-            latents: l
-                .chunks(d)
-                .flat_map(|r| model.latent_norm.normalize_vec(r))
-                .collect(),
-            actions: x
-                .chunks(a)
-                .flat_map(|r| model.action_norm.normalize_vec(r))
-                .collect(),
+            latents: norm(&l, &llo, &lhi),
+            actions: norm(&x, &alo, &ahi),
             instruction: instructions
                 .iter()
                 .position(|s| *s == ds.manifest.episodes[i].instruction)
@@ -172,12 +173,26 @@ pub fn train(job: &TrainJob, encoder: &LanguageEncoder) -> anyhow::Result<TrainS
             length: ds.manifest.episodes[i].length,
         })
         .collect();
-    let data = LatentData::new(episodes, table, d, a);
+    let mut data = LatentData::new(episodes, table, d, a);
     if data.transitions() == 0 {
         bail!(
             "dataset {} has no episode with at least 2 steps",
             job.data.display()
         );
+    }
+    data.delta_scale = data.displacement_scale(model_cfg.horizon);
+    let neg: Vec<f32> = data.delta_scale.iter().map(|m| -m).collect();
+    store.insert(
+        "normalizer.delta.min",
+        &Tensor::new(neg.as_slice(), &Device::Cpu)?,
+    )?;
+    store.insert(
+        "normalizer.delta.max",
+        &Tensor::new(data.delta_scale.as_slice(), &Device::Cpu)?,
+    )?;
+    let model = SkillDiffuser::new(store.var_builder(), &model_cfg, UnetWeights::Trained)?;
+    for (name, var) in store.vars_with_prefix(&["unet."]) {
+        store.insert(&format!("ema_{name}"), var.as_tensor())?;
     }
     // 3. optimisers and state
     let params = |lr| AdamWParams {
