@@ -36,6 +36,16 @@ impl Sampler {
     }
 }
 
+/// What the ε-model's output means.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Prediction {
+    /// The noise ε (the paper, Decision Diffuser).
+    Epsilon,
+    /// The clean plan x₀ (Diffuser's choice for planning).
+    Sample,
+}
+
 /// Diffusion settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -52,6 +62,8 @@ pub struct DiffusionConfig {
     pub noise_temperature: f64,
     /// The sampler used unless a request overrides it.
     pub sampler: Sampler,
+    /// Whether the network predicts the noise or the clean plan.
+    pub prediction: Prediction,
 }
 
 impl Default for DiffusionConfig {
@@ -63,6 +75,7 @@ impl Default for DiffusionConfig {
             clip_denoised: true,
             noise_temperature: 0.5,
             sampler: Sampler::Ddpm,
+            prediction: Prediction::Epsilon,
         }
     }
 }
@@ -109,13 +122,18 @@ pub fn training_loss(
         &Device::Cpu,
     )?;
     let mask = keep_mask(b, cfg.condition_dropout, rng, &Device::Cpu)?;
-    let eps = unet.forward(&xt, &t, cond, &mask)?;
-    (eps.narrow(1, 1, h - 1)? - noise.narrow(1, 1, h - 1)?)?
+    let out = unet.forward(&xt, &t, cond, &mask)?;
+    let target = match cfg.prediction {
+        Prediction::Epsilon => &noise,
+        Prediction::Sample => x0,
+    };
+    (out.narrow(1, 1, h - 1)? - target.narrow(1, 1, h - 1)?)?
         .sqr()?
         .mean_all()
 }
 
-/// ε̂ with classifier-free guidance, both passes in one forward of batch 2B.
+/// The network's output (ε̂ or x̂₀) with classifier-free guidance, both passes in one forward
+/// of batch 2B (the combination is linear, so it applies to either parametrisation).
 fn guided_eps(
     unet: &TemporalUnet,
     cfg: &DiffusionConfig,
@@ -148,6 +166,23 @@ fn guided_eps(
     let (ec, eu) = (eps.narrow(0, 0, b)?, eps.narrow(0, b, b)?);
     // ε_u + w·(ε_c − ε_u) = w·ε_c + (1 − w)·ε_u
     (ec * w)? + (eu * (1.0 - w))?
+}
+
+/// x̂₀ at step i, from the guided network output.
+fn denoised(
+    unet: &TemporalUnet,
+    cfg: &DiffusionConfig,
+    schedule: &Schedule,
+    x: &Tensor,
+    i: usize,
+    cond: &Tensor,
+) -> Result<Tensor> {
+    let out = guided_eps(unet, cfg, x, i, cond)?;
+    let ab = schedule.alphas_cumprod[i];
+    match cfg.prediction {
+        Prediction::Epsilon => (x * (1.0 / ab).sqrt())? - (out * (1.0 / ab - 1.0).sqrt())?,
+        Prediction::Sample => Ok(out),
+    }
 }
 
 /// Noise `(B, H, D)` with one independent stream per sample, scaled by `scale`.
@@ -199,9 +234,7 @@ pub fn sample(
     match sampler {
         Sampler::Ddpm => {
             for i in (0..schedule.len()).rev() {
-                let eps = guided_eps(unet, cfg, &x, i, cond)?;
-                let ab = schedule.alphas_cumprod[i];
-                let x0 = clip(((&x * (1.0 / ab).sqrt())? - (eps * (1.0 / ab - 1.0).sqrt())?)?)?;
+                let x0 = clip(denoised(unet, cfg, schedule, &x, i, cond)?)?;
                 let mean = ((x0 * schedule.posterior_mean_coef1[i])?
                     + (&x * schedule.posterior_mean_coef2[i])?)?;
                 x = if i > 0 {
@@ -216,9 +249,8 @@ pub fn sample(
         Sampler::Ddim { steps } => {
             let idx = schedule.ddim_indices(steps);
             for (j, &i) in idx.iter().enumerate() {
-                let eps = guided_eps(unet, cfg, &x, i, cond)?;
                 let ab = schedule.alphas_cumprod[i];
-                let x0 = clip(((&x - (eps * (1.0 - ab).sqrt())?)? * (1.0 / ab.sqrt()))?)?;
+                let x0 = clip(denoised(unet, cfg, schedule, &x, i, cond)?)?;
                 let ab_prev = idx.get(j + 1).map_or(1.0, |&p| schedule.alphas_cumprod[p]);
                 x = if ab_prev < 1.0 {
                     // ε re-derived from the clamped x̂₀ keeps the update on the data manifold.
@@ -261,6 +293,21 @@ mod tests {
     #[test]
     fn samplers_are_deterministic_for_a_seed_and_inpaint() -> Result<()> {
         let (unet, sched, cfg) = tiny()?;
+        let x0_cfg = DiffusionConfig {
+            prediction: Prediction::Sample,
+            ..cfg.clone()
+        };
+        for cfg in [cfg, x0_cfg] {
+            deterministic_and_inpainted(&unet, &sched, &cfg)?;
+        }
+        Ok(())
+    }
+
+    fn deterministic_and_inpainted(
+        unet: &TemporalUnet,
+        sched: &Schedule,
+        cfg: &DiffusionConfig,
+    ) -> Result<()> {
         let cond = Tensor::ones((2, 4), DType::F32, &Device::Cpu)?;
         let cur = Tensor::new(&[[0.1f32, 0.2, 0.3], [-0.5, 0.0, 0.5]], &Device::Cpu)?;
         for sampler in [Sampler::Ddpm, Sampler::Ddim { steps: 5 }] {
@@ -268,9 +315,9 @@ mod tests {
                 let (mut a, mut b) = (Rng::new(seed), Rng::new(seed + 1));
                 sample(
                     Denoiser {
-                        unet: &unet,
-                        schedule: &sched,
-                        cfg: &cfg,
+                        unet,
+                        schedule: sched,
+                        cfg,
                     },
                     sampler,
                     &cond,
