@@ -9,3 +9,4 @@ cargo clippy --release --all-targets -- -D warnings
 cargo test --release
 ruff check client-py scripts
 python3 -m pytest client-py -q
+bash scripts/check-docker.sh
