@@ -14,8 +14,8 @@ use std::time::Instant;
 /// `skilldiffuser bench` flags.
 #[derive(Debug, Clone, clap::Args)]
 pub struct BenchArgs {
-    /// Model configs to time: `default` (the shipped default network), `paper`, or a JSON file
-    /// with a `model` section.
+    /// Model configs to time: `default` (configs/mt10-state.json, run from the repository
+    /// root), `paper`, or a JSON file with a `model` section.
     #[arg(long, value_delimiter = ',', default_value = "default,paper")]
     pub configs: Vec<String>,
     /// Batch sizes (concurrent episodes replanning together).
@@ -32,23 +32,18 @@ pub struct BenchArgs {
     pub ddpm_max_params: usize,
 }
 
-/// The network the shipped default models use: the paper's architecture, narrower.
-pub fn default_model_config(latent_dim: usize, action_dim: usize) -> ModelConfig {
-    let mut cfg = ModelConfig {
-        observation: crate::policy::encoders::ObservationConfig::State { dim: latent_dim },
-        action_dim,
-        action_low: vec![-1.0; action_dim],
-        action_high: vec![1.0; action_dim],
-        ..Default::default()
-    };
-    cfg.unet.dim = 32;
-    cfg.diffusion.sampler = Sampler::Ddim { steps: 10 };
-    cfg
-}
-
 fn resolve(name: &str) -> anyhow::Result<ModelConfig> {
     Ok(match name {
-        "default" => default_model_config(39, 4),
+        // The shipped default: the model section of configs/mt10-state.json on MT10's specs.
+        "default" => {
+            let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string("configs/mt10-state.json")?)?;
+            let mut m = v.get("model").cloned().unwrap_or_default();
+            m["observation"] = serde_json::json!({"kind": "state", "dim": 39});
+            m["action_dim"] = 4.into();
+            m["action_low"] = serde_json::json!([-1.0, -1.0, -1.0, -1.0]);
+            m["action_high"] = serde_json::json!([1.0, 1.0, 1.0, 1.0]);
+            serde_json::from_value(m)?
+        }
         // The paper's LOReL planner: 128-d latents, 5-d actions, every module at its default.
         "paper" => ModelConfig {
             observation: crate::policy::encoders::ObservationConfig::State { dim: 128 },

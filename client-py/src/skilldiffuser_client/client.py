@@ -6,7 +6,6 @@ import queue
 import threading
 import time
 import uuid
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import grpc
@@ -212,9 +211,3 @@ class PolicyClient:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def iter_plan(ep: Episode, observations: Iterator[np.ndarray]) -> Iterator[PlanResult]:
-    """Plans every observation in turn (convenience for replaying recorded observations)."""
-    for o in observations:
-        yield ep.plan(o)

@@ -62,11 +62,6 @@ impl EpisodeState {
         self.seed = seed;
         self.rng = Rng::new(seed);
     }
-
-    /// The plan being followed, if any.
-    pub fn plan(&self) -> Option<&Plan> {
-        self.plan.as_ref()
-    }
 }
 
 /// One observation, as it arrives.

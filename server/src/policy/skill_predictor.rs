@@ -179,11 +179,6 @@ impl SkillPredictor {
         })
     }
 
-    /// The settings it was built with.
-    pub fn config(&self) -> &SkillPredictorConfig {
-        &self.cfg
-    }
-
     /// Continuous skills z̃ `(B, skill_dim)`, read at the last state token. Dropout is on when
     /// `rng` is given (training).
     pub fn forward(&self, inp: &SkillInputs, mut rng: Option<&mut Rng>) -> Result<Tensor> {

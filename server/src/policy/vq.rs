@@ -93,11 +93,6 @@ impl VectorQuantizer {
         })
     }
 
-    /// The codebook `(num_codes, code_dim)`.
-    pub fn codebook(&self) -> &Tensor {
-        self.codebook.as_tensor()
-    }
-
     /// True once the k-means initialisation has run.
     pub fn is_initialized(&self) -> Result<bool> {
         Ok(self.initted.as_tensor().to_vec1::<f32>()?[0] > 0.5)
@@ -139,13 +134,6 @@ impl VectorQuantizer {
             commitment_loss,
             codes_in,
         })
-    }
-
-    /// The skill vector of code `i` as the planner uses it (`project_out(codebook[i])`).
-    pub fn embed_codes(&self, indices: &[u32]) -> Result<Tensor> {
-        let idx = Tensor::new(indices, self.codebook.device())?;
-        self.project_out
-            .forward(&self.codebook.as_tensor().index_select(&idx, 0)?)
     }
 
     /// k-means (Lloyd, `kmeans_iters` rounds) on one batch; seeds the EMA buffers with the result.

@@ -96,11 +96,6 @@ impl EpisodeStore {
         self.len() == 0
     }
 
-    /// The idle TTL.
-    pub fn ttl(&self) -> Duration {
-        self.ttl
-    }
-
     /// Starts `id` afresh (an existing episode of that id is reset).
     pub fn start(
         &self,
@@ -137,10 +132,20 @@ impl EpisodeStore {
         }
     }
 
-    /// Lends `id`'s state to one step.
+    /// Lends `id`'s state to one step. Only this episode's expiry is checked here (the step path
+    /// stays O(1)); the background sweeper evicts the others.
     pub fn checkout(self: &Arc<Self>, id: &str) -> Result<Checkout, ServeError> {
-        self.sweep();
         let mut inner = self.lock();
+        let expired = inner
+            .live
+            .get(id)
+            .is_some_and(|e| e.state.is_some() && e.last_used.elapsed() > self.ttl);
+        if expired {
+            inner.evict(id);
+            drop(inner);
+            (self.on_evict)(1);
+            return Err(ServeError::EvictedEpisode(id.into(), self.ttl));
+        }
         let Some(e) = inner.live.get_mut(id) else {
             return Err(if inner.evicted.contains(id) {
                 ServeError::EvictedEpisode(id.into(), self.ttl)
@@ -148,10 +153,7 @@ impl EpisodeStore {
                 ServeError::UnknownEpisode(id.into())
             });
         };
-        let state = e
-            .state
-            .take()
-            .ok_or_else(|| ServeError::EpisodeBusy(id.into()))?;
+        let state = e.state.take().ok_or_else(|| ServeError::EpisodeBusy(id.into()))?;
         e.last_used = Instant::now();
         Ok(Checkout {
             store: self.clone(),
@@ -254,6 +256,10 @@ mod tests {
         ));
         assert_eq!(evicted.load(Ordering::SeqCst), 1);
         store.start("c", "x".into(), emb(), 3).unwrap(); // room again
+        // A step on an expired episode evicts it on the spot, sweeper or not.
+        tokio::time::advance(Duration::from_secs(11)).await;
+        assert!(matches!(store.checkout("c"), Err(ServeError::EvictedEpisode(..))));
+        assert_eq!(evicted.load(Ordering::SeqCst), 2);
     }
 
     #[tokio::test(start_paused = true)]
