@@ -36,7 +36,8 @@ fn resolve(name: &str) -> anyhow::Result<ModelConfig> {
     Ok(match name {
         // The shipped default: the model section of configs/mt10-state.json on MT10's specs.
         "default" => {
-            let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string("configs/mt10-state.json")?)?;
+            let v: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string("configs/mt10-state.json")?)?;
             let mut m = v.get("model").cloned().unwrap_or_default();
             m["observation"] = serde_json::json!({"kind": "state", "dim": 39});
             m["action_dim"] = 4.into();

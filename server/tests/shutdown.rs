@@ -3,7 +3,6 @@
 mod common;
 
 use skilldiffuser::serve::pb::{self, policy_client::PolicyClient};
-use skilldiffuser::train::{TrainJob, train};
 use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
 use std::time::Duration;
@@ -11,26 +10,9 @@ use std::time::Duration;
 /// A model whose DDPM-200 replan takes a noticeable fraction of a second (weights barely trained:
 /// only the time matters here).
 fn slow_checkpoint(dir: &std::path::Path) -> std::path::PathBuf {
-    let data = dir.join("data");
-    common::write_left_right(&data, 2, 10);
-    let cfg = dir.join("config.json");
-    let text = r#"{"model": {"unet": {"dim": 32}, "skill_predictor": {"dim": 32, "mlp_dim": 64, "skill_dim": 32}},
-                   "training": {"steps": 2, "batch_size": 4, "checkpoint_every": 0}}"#;
-    std::fs::write(&cfg, text).unwrap();
-    let out = dir.join("slow");
-    train(
-        &TrainJob {
-            data,
-            config: Some(cfg),
-            out: out.clone(),
-            resume: false,
-            steps: None,
-            quiet: true,
-        },
-        &common::encoder(),
-    )
-    .unwrap();
-    out
+    let config = r#"{"model": {"unet": {"dim": 32}, "skill_predictor": {"dim": 32, "mlp_dim": 64, "skill_dim": 32}},
+                     "training": {"steps": 2, "batch_size": 4, "checkpoint_every": 0}}"#;
+    common::train_left_right(dir, "slow", config, 2, 10)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

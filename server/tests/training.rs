@@ -63,57 +63,31 @@ fn a_config_that_contradicts_the_dataset_is_refused_naming_the_field() {
     let data = tmp.path().join("data");
     common::write_left_right(&data, 2, 5);
     let enc = common::encoder();
-    let cfg = config(
-        tmp.path(),
-        5,
-        r#"{"observation": {"kind": "state", "dim": 39}}"#,
-    );
-    let err = format!(
-        "{:#}",
-        train(
-            &job(&data, Some(cfg), &tmp.path().join("m"), false, None),
-            &enc
-        )
-        .unwrap_err()
-    );
-    assert!(
-        err.contains("observation.shape") && err.contains("[2]"),
-        "{err}"
-    );
-    let cfg = config(
-        tmp.path(),
-        5,
-        r#"{"action_dim": 3, "action_low": [-1,-1,-1], "action_high": [1,1,1]}"#,
-    );
-    let err = format!(
-        "{:#}",
-        train(
-            &job(&data, Some(cfg), &tmp.path().join("m"), false, None),
-            &enc
-        )
-        .unwrap_err()
-    );
-    assert!(err.contains("action_dim"), "{err}");
-    let cfg = config(tmp.path(), 5, r#"{"horizon": 5}"#);
-    let err = format!(
-        "{:#}",
-        train(
-            &job(&data, Some(cfg), &tmp.path().join("m"), false, None),
-            &enc
-        )
-        .unwrap_err()
-    );
-    assert!(err.contains("horizon 5"), "{err}");
+    let refusal = |cfg: Option<std::path::PathBuf>| {
+        let j = job(&data, cfg, &tmp.path().join("m"), false, None);
+        format!("{:#}", train(&j, &enc).expect_err("training must refuse"))
+    };
+    for (model, needle) in [
+        (
+            r#"{"observation": {"kind": "state", "dim": 39}}"#,
+            "observation.shape is [2]",
+        ),
+        (
+            r#"{"action_dim": 3, "action_low": [-1,-1,-1], "action_high": [1,1,1]}"#,
+            "action_dim",
+        ),
+        (r#"{"horizon": 5}"#, "horizon 5"),
+    ] {
+        let err = refusal(Some(config(tmp.path(), 5, model)));
+        assert!(err.contains(needle), "{model}: {err}");
+    }
     // A manifest that lies about an episode's length.
     let m = data.join("manifest.json");
     let text = std::fs::read_to_string(&m)
         .unwrap()
         .replacen("\"length\": 5", "\"length\": 6", 1);
     std::fs::write(&m, text).unwrap();
-    let err = format!(
-        "{:#}",
-        train(&job(&data, None, &tmp.path().join("m"), false, None), &enc).unwrap_err()
-    );
+    let err = refusal(None);
     assert!(
         err.contains("episodes[0]") && err.contains("observations have shape"),
         "{err}"

@@ -5,6 +5,7 @@
 
 pub mod checkpoint;
 pub mod config;
+pub mod conv1d;
 pub mod diffusion;
 pub mod encoders;
 pub mod inverse_dynamics;

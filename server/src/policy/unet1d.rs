@@ -7,6 +7,7 @@
 //! Departure from the paper: upsampling is nearest-neighbour ×2 + Conv1d(k3) instead of
 //! ConvTranspose1d(k4, s2), which has no backward in candle. Activations are `(B, L, C)`.
 
+use super::conv1d::{Conv, ConvBlock};
 use super::layers::{Mlp2, mish};
 use candle_core::{D, DType, Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
@@ -64,142 +65,6 @@ impl UNetConfig {
     }
 }
 
-/// A 1-D convolution over `(B, L, C)` sequences, as im2col + one matmul.
-///
-/// Written out because candle 0.11.1's conv1d weight gradient is wrong for batches larger than
-/// one (measured against finite differences; see docs/method.md), and because keeping the
-/// channels last avoids transposes between layers. The weight is stored as `(k, C_in, C_out)`,
-/// which reshapes for free into the matmul's `(k·C_in, C_out)`.
-#[derive(Debug, Clone)]
-struct Conv {
-    weight: Tensor,
-    bias: Tensor,
-    k: usize,
-    pad: (usize, usize),
-}
-
-impl Conv {
-    fn new(
-        c_in: usize,
-        c_out: usize,
-        k: usize,
-        pad: (usize, usize),
-        vb: VarBuilder,
-    ) -> Result<Self> {
-        let fan_in = (c_in * k) as f64;
-        let weight = vb.get_with_hints(
-            (k, c_in, c_out),
-            "weight",
-            candle_nn::Init::Randn {
-                mean: 0.0,
-                stdev: (2.0 / fan_in).sqrt(),
-            },
-        )?;
-        let bound = 1.0 / fan_in.sqrt();
-        let bias = vb.get_with_hints(
-            c_out,
-            "bias",
-            candle_nn::Init::Uniform {
-                lo: -bound,
-                up: bound,
-            },
-        )?;
-        Ok(Self {
-            weight,
-            bias,
-            k,
-            pad,
-        })
-    }
-}
-
-impl Module for Conv {
-    /// `(B, L, C_in)` → `(B, L + pad − k + 1, C_out)`.
-    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        let (b, _, c_in) = xs.dims3()?;
-        let xs = if self.pad != (0, 0) {
-            xs.pad_with_zeros(1, self.pad.0, self.pad.1)?
-        } else {
-            xs.clone()
-        };
-        let l_out = xs.dim(1)? + 1 - self.k;
-        let patches = if self.k == 1 {
-            xs
-        } else {
-            let views = (0..self.k)
-                .map(|j| xs.narrow(1, j, l_out))
-                .collect::<Result<Vec<_>>>()?;
-            Tensor::cat(&views, 2)? // (B, L_out, k·C_in), tap-major like the weight
-        };
-        let c_out = self.bias.dim(0)?;
-        let w = self.weight.reshape((self.k * c_in, c_out))?;
-        patches
-            .reshape((b * l_out, self.k * c_in))?
-            .matmul(&w)?
-            .broadcast_add(&self.bias)?
-            .reshape((b, l_out, c_out))
-    }
-}
-
-/// GroupNorm over `(B, L, C)`: statistics per sample and group of C/G channels, over all L.
-#[derive(Debug, Clone)]
-struct GroupNorm {
-    weight: Tensor,
-    bias: Tensor,
-    groups: usize,
-}
-
-impl GroupNorm {
-    fn new(groups: usize, c: usize, vb: VarBuilder) -> Result<Self> {
-        let weight = vb.get_with_hints(c, "weight", candle_nn::Init::Const(1.0))?;
-        let bias = vb.get_with_hints(c, "bias", candle_nn::Init::Const(0.0))?;
-        Ok(Self {
-            weight,
-            bias,
-            groups,
-        })
-    }
-}
-
-impl Module for GroupNorm {
-    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        let (b, l, c) = xs.dims3()?;
-        let g = self.groups;
-        let n = (l * (c / g)) as f64;
-        let x = xs.reshape((b, l, g, c / g))?;
-        let mean = (x.sum_keepdim(3)?.sum_keepdim(1)? / n)?;
-        let xc = x.broadcast_sub(&mean)?;
-        let var = (xc.sqr()?.sum_keepdim(3)?.sum_keepdim(1)? / n)?;
-        let xn = xc
-            .broadcast_div(&(var + 1e-5)?.sqrt()?)?
-            .reshape((b, l, c))?;
-        xn.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)
-    }
-}
-
-/// Conv → GroupNorm → Mish.
-#[derive(Debug, Clone)]
-struct ConvBlock {
-    conv: Conv,
-    norm: GroupNorm,
-}
-
-impl ConvBlock {
-    fn new(c_in: usize, c_out: usize, cfg: &UNetConfig, vb: VarBuilder) -> Result<Self> {
-        let p = cfg.kernel_size / 2;
-        Ok(Self {
-            conv: Conv::new(c_in, c_out, cfg.kernel_size, (p, p), vb.pp("conv"))?,
-            norm: GroupNorm::new(cfg.groups, c_out, vb.pp("norm"))?,
-        })
-    }
-}
-
-impl Module for ConvBlock {
-    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        mish(&self.norm.forward(&self.conv.forward(xs)?)?)
-    }
-}
-
 /// `out = block2(block1(x) + W·mish(emb)) + residual(x)`.
 #[derive(Debug, Clone)]
 struct ResidualBlock {
@@ -223,8 +88,8 @@ impl ResidualBlock {
             None
         };
         Ok(Self {
-            block1: ConvBlock::new(c_in, c_out, cfg, vb.pp("block1"))?,
-            block2: ConvBlock::new(c_out, c_out, cfg, vb.pp("block2"))?,
+            block1: ConvBlock::new(c_in, c_out, cfg.kernel_size, cfg.groups, vb.pp("block1"))?,
+            block2: ConvBlock::new(c_out, c_out, cfg.kernel_size, cfg.groups, vb.pp("block2"))?,
             emb_proj: candle_nn::linear(emb_dim, c_out, vb.pp("emb_proj"))?,
             residual,
         })
@@ -334,7 +199,13 @@ impl TemporalUnet {
             mid1: ResidualBlock::new(mid, mid, emb_dim, cfg, vb.pp("mid1"))?,
             mid2: ResidualBlock::new(mid, mid, emb_dim, cfg, vb.pp("mid2"))?,
             ups,
-            final_block: ConvBlock::new(chans[1], chans[1], cfg, vb.pp("final_block"))?,
+            final_block: ConvBlock::new(
+                chans[1],
+                chans[1],
+                cfg.kernel_size,
+                cfg.groups,
+                vb.pp("final_block"),
+            )?,
             final_conv: Conv::new(chans[1], transition_dim, 1, (0, 0), vb.pp("final_conv"))?,
             dim,
         })

@@ -153,7 +153,10 @@ impl EpisodeStore {
                 ServeError::UnknownEpisode(id.into())
             });
         };
-        let state = e.state.take().ok_or_else(|| ServeError::EpisodeBusy(id.into()))?;
+        let state = e
+            .state
+            .take()
+            .ok_or_else(|| ServeError::EpisodeBusy(id.into()))?;
         e.last_used = Instant::now();
         Ok(Checkout {
             store: self.clone(),
@@ -258,7 +261,10 @@ mod tests {
         store.start("c", "x".into(), emb(), 3).unwrap(); // room again
         // A step on an expired episode evicts it on the spot, sweeper or not.
         tokio::time::advance(Duration::from_secs(11)).await;
-        assert!(matches!(store.checkout("c"), Err(ServeError::EvictedEpisode(..))));
+        assert!(matches!(
+            store.checkout("c"),
+            Err(ServeError::EvictedEpisode(..))
+        ));
         assert_eq!(evicted.load(Ordering::SeqCst), 2);
     }
 

@@ -4,6 +4,8 @@ pub mod adamw;
 pub mod batches;
 pub mod config;
 pub mod dataset;
+mod progress;
+mod snapshot;
 pub mod trainer;
 
 pub use config::{TrainConfig, TrainFile};

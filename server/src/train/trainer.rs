@@ -9,9 +9,11 @@ use super::adamw::{AdamW, AdamWParams};
 use super::batches::{InstructionTable, LatentData, LatentEpisode};
 use super::config::{TrainConfig, TrainFile, check_against_data};
 use super::dataset::{Dataset, Observations};
-use crate::policy::checkpoint::{self, CheckpointConfig, EncoderIdentity};
+use super::progress::Progress;
+use super::snapshot::{CheckpointMeta, TrainerState, save_all, training_dir};
+use crate::policy::checkpoint;
 use crate::policy::encoders::{ObservationBatch, ObservationEncoder};
-use crate::policy::language::{ENCODER_NAME, LanguageEncoder};
+use crate::policy::language::LanguageEncoder;
 use crate::policy::model::{SkillDiffuser, UnetWeights};
 use crate::policy::normalizer::LimitsNormalizer;
 use crate::policy::params::ParamStore;
@@ -20,8 +22,8 @@ use crate::policy::{ModelConfig, diffusion};
 use anyhow::{Context, bail};
 use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
-use std::io::{IsTerminal, Write};
-use std::path::{Path, PathBuf};
+use std::io::Write;
+use std::path::PathBuf;
 use std::time::Instant;
 
 /// What to train.
@@ -63,18 +65,6 @@ pub struct TrainSummary {
     pub seconds: f64,
     /// The last step's losses.
     pub last: StepLosses,
-}
-
-#[derive(Serialize, Deserialize)]
-struct TrainerState {
-    step: u64,
-    rng: [u64; 4],
-    main_t: u64,
-    inverse_t: u64,
-}
-
-fn training_dir(out: &Path) -> PathBuf {
-    out.join("training")
 }
 
 /// Runs a training job to completion, writing checkpoints into `job.out`.
@@ -404,106 +394,4 @@ fn encode_episode(
             out
         }
     })
-}
-
-struct CheckpointMeta<'a> {
-    model: &'a ModelConfig,
-    training: &'a TrainConfig,
-    spec: &'a crate::policy::spec::DataSpec,
-    fingerprint: &'a str,
-    encoder: &'a LanguageEncoder,
-    instructions: &'a [String],
-}
-
-fn save_all(
-    out: &Path,
-    m: &CheckpointMeta,
-    store: &ParamStore,
-    main: &AdamW,
-    inv: &AdamW,
-    step: u64,
-    rng: &Rng,
-) -> anyhow::Result<()> {
-    let cfg = CheckpointConfig {
-        format_version: checkpoint::FORMAT_VERSION,
-        model: m.model.clone(),
-        training: serde_json::to_value(m.training)?,
-        data: m.spec.clone(),
-        dataset_fingerprint: m.fingerprint.to_owned(),
-        code_revision: option_env!("SKILLDIFFUSER_GIT_REV")
-            .unwrap_or("unknown")
-            .to_owned(),
-        language_encoder: EncoderIdentity {
-            name: ENCODER_NAME.into(),
-            sha256: m.encoder.sha256().to_owned(),
-        },
-        steps: step,
-        instructions: m.instructions.to_vec(),
-    };
-    checkpoint::save(out, &cfg, store)?;
-    let tdir = training_dir(out);
-    main.save(&tdir.join("optimizer-main.safetensors"))?;
-    inv.save(&tdir.join("optimizer-inverse.safetensors"))?;
-    let st = TrainerState {
-        step,
-        rng: rng.state(),
-        main_t: main.t,
-        inverse_t: inv.t,
-    };
-    std::fs::write(tdir.join("state.json"), serde_json::to_string(&st)?)?;
-    Ok(())
-}
-
-/// A progress bar on a terminal, periodic log lines otherwise.
-struct Progress {
-    bar: Option<indicatif::ProgressBar>,
-    lines: bool,
-}
-
-impl Progress {
-    fn new(total: u64, start: u64, quiet: bool) -> Self {
-        let tty = std::io::stderr().is_terminal();
-        let bar = (!quiet && tty).then(|| {
-            let b = indicatif::ProgressBar::new(total);
-            b.set_style(
-                indicatif::ProgressStyle::with_template(
-                    "{bar:30} {pos}/{len} [{elapsed_precise}<{eta_precise}] {msg}",
-                )
-                .expect("valid template"),
-            );
-            b.set_position(start);
-            b
-        });
-        Self {
-            bar,
-            lines: !quiet && !tty,
-        }
-    }
-
-    fn tick(&self, step: u64, l: &StepLosses) {
-        if let Some(b) = &self.bar {
-            b.set_position(step);
-            if step.is_multiple_of(10) {
-                b.set_message(format!(
-                    "diff {:.4} commit {:.4} inv {:.4} codes {}",
-                    l.diffusion, l.commitment, l.inverse, l.codes_used
-                ));
-            }
-        }
-    }
-
-    fn log(&self, step: u64, l: &StepLosses) {
-        if self.lines {
-            eprintln!(
-                "step {step}: diff {:.4} commit {:.4} inv {:.4} codes {}",
-                l.diffusion, l.commitment, l.inverse, l.codes_used
-            );
-        }
-    }
-
-    fn finish(&self) {
-        if let Some(b) = &self.bar {
-            b.finish();
-        }
-    }
 }

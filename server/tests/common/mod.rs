@@ -1,6 +1,8 @@
 //! Shared test helpers: the language encoder and a tiny synthetic "left / right" task.
 #![allow(dead_code)]
 
+pub mod server;
+
 use skilldiffuser::policy::language::{LanguageEncoder, default_dir};
 use skilldiffuser::policy::spec::{ActionSpec, ObservationSpec};
 use skilldiffuser::train::dataset::{self, EpisodeData, EpisodeMeta, Observations};
@@ -9,29 +11,41 @@ use std::path::Path;
 use std::path::PathBuf;
 use std::sync::{Arc, OnceLock};
 
-/// Trains the tiny left/right model once per test binary; returns its checkpoint directory.
+/// Trains a model on the left/right task with `config` (JSON) into `dir/name`; returns it.
+pub fn train_left_right(
+    dir: &Path,
+    name: &str,
+    config: &str,
+    per_side: usize,
+    len: usize,
+) -> PathBuf {
+    let data = dir.join(format!("{name}-data"));
+    write_left_right(&data, per_side, len);
+    let cfg = dir.join(format!("{name}-config.json"));
+    std::fs::write(&cfg, config).unwrap();
+    let out = dir.join(name);
+    let job = TrainJob {
+        data,
+        config: Some(cfg),
+        out: out.clone(),
+        resume: false,
+        steps: None,
+        quiet: true,
+    };
+    let summary = train(&job, &encoder()).expect("training");
+    eprintln!(
+        "trained {name}: {} steps in {:.1}s: {:?}",
+        summary.steps, summary.seconds, summary.last
+    );
+    out
+}
+
+/// The tiny left/right model, trained once per test binary; returns its checkpoint directory.
 pub fn trained() -> &'static (tempfile::TempDir, PathBuf) {
     static CK: OnceLock<(tempfile::TempDir, PathBuf)> = OnceLock::new();
     CK.get_or_init(|| {
         let tmp = tempfile::tempdir().unwrap();
-        let data = tmp.path().join("data");
-        write_left_right(&data, 16, 12);
-        let cfg = tmp.path().join("config.json");
-        std::fs::write(&cfg, TINY_CONFIG).unwrap();
-        let out = tmp.path().join("model");
-        let job = TrainJob {
-            data,
-            config: Some(cfg),
-            out: out.clone(),
-            resume: false,
-            steps: None,
-            quiet: true,
-        };
-        let summary = train(&job, &encoder()).expect("training");
-        eprintln!(
-            "trained {} steps in {:.1}s: {:?}",
-            summary.steps, summary.seconds, summary.last
-        );
+        let out = train_left_right(tmp.path(), "model", TINY_CONFIG, 16, 12);
         (tmp, out)
     })
 }
