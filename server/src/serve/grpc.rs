@@ -27,10 +27,8 @@ pub struct PolicyService {
     pub ready: Readiness,
     /// Live episodes.
     pub episodes: Arc<EpisodeStore>,
-    /// Admission control: one permit per request in flight.
+    /// Admission control: one permit per request in flight (`info_limits.max_in_flight`).
     pub permits: Arc<Semaphore>,
-    /// Its size.
-    pub max_in_flight: usize,
     /// Request limits.
     pub limits: RequestLimits,
     /// Published in `GetPolicyInfo`.
@@ -51,7 +49,7 @@ impl PolicyService {
         self.permits
             .clone()
             .try_acquire_owned()
-            .map_err(|_| ServeError::Overloaded(self.max_in_flight))
+            .map_err(|_| ServeError::Overloaded(self.info_limits.max_in_flight as usize))
     }
 
     /// Records the outcome of an RPC.

@@ -100,7 +100,6 @@ pub async fn serve(
         ready: ready.clone(),
         episodes: episodes.clone(),
         permits: Arc::new(tokio::sync::Semaphore::new(cfg.max_in_flight)),
-        max_in_flight: cfg.max_in_flight,
         limits: convert::RequestLimits {
             max_instruction_bytes: cfg.max_instruction_bytes,
             max_message_bytes: cfg.max_message_bytes,
