@@ -1,13 +1,23 @@
-//! `skilldiffuser bench`: the time of one replan (skill prediction + sampling + inverse
-//! dynamics) for a model configuration, at several batch sizes and samplers. Random weights:
-//! the cost does not depend on their values. Medians over repeated runs (the machine is noisy).
+//! `skilldiffuser bench`: the cost of one replan (skill prediction + sampling + inverse
+//! dynamics) against the machine's limits, for model configurations, batch sizes, samplers and
+//! weight precisions. Random weights: the cost does not depend on their values.
+//!
+//! Two probes run first, in the same process and thread setting: an sgemm (candle's matmul,
+//! 1024³) for peak arithmetic, and a sequential read of 256 MiB for memory bandwidth. Each row
+//! then reports the achieved GFLOP/s (multiply-adds of the U-Net's convolutions and embedding
+//! projections, ×2) and GB/s (packed weights streamed once per denoising step, whatever the
+//! batch, since guidance runs as one forward of 2B), the floor those two limits put on the replan,
+//! and the measured time as a multiple of it. Medians over repeats (the machine is shared).
 
 use crate::policy::language::InstructionEmbedding;
 use crate::policy::model::{SkillDiffuser, UnetWeights};
+use crate::policy::packed::WeightPrecision;
 use crate::policy::params::ParamStore;
 use crate::policy::planner::{EpisodeState, Observation, StepInput, plan_step};
 use crate::policy::{ModelConfig, Sampler};
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
+use serde::Serialize;
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -24,12 +34,96 @@ pub struct BenchArgs {
     /// DDIM step counts to time besides DDPM over all T steps.
     #[arg(long, value_delimiter = ',', default_value = "10")]
     pub ddim_steps: Vec<usize>,
+    /// Skip DDPM for configs with more than this many U-Net parameters.
+    #[arg(long, default_value_t = usize::MAX)]
+    pub ddpm_max_params: usize,
+    /// Weight precisions of the planning U-Net.
+    #[arg(long, value_delimiter = ',', default_value = "f32")]
+    pub weights: Vec<WeightPrecision>,
     /// Timed repetitions per cell (the median is printed).
     #[arg(long, default_value_t = 3)]
     pub repeats: usize,
-    /// Skip DDPM for configs with more than this many U-Net parameters (it takes minutes).
-    #[arg(long, default_value_t = usize::MAX)]
-    pub ddpm_max_params: usize,
+    /// Also write the probes and rows as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+/// The machine's measured limits.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Probes {
+    /// Threads candle's matmul uses (`RAYON_NUM_THREADS`).
+    pub threads: usize,
+    /// Median sgemm rate, 1024³ f32.
+    pub sgemm_gflops: f64,
+    /// Median sequential read rate over 256 MiB.
+    pub read_gbs: f64,
+}
+
+/// One timed cell.
+#[derive(Debug, Clone, Serialize)]
+pub struct Row {
+    pub config: String,
+    pub unet_params: usize,
+    pub weights: WeightPrecision,
+    pub sampler: String,
+    pub batch: usize,
+    pub ms_per_replan: f64,
+    pub ms_per_denoise_step: f64,
+    pub gflop_per_replan: f64,
+    pub gb_per_replan: f64,
+    pub gflops: f64,
+    pub gbs: f64,
+    /// `bandwidth` or `flops`: which limit the floor comes from.
+    pub bound: &'static str,
+    pub floor_ms: f64,
+    pub times_floor: f64,
+}
+
+fn median(mut xs: Vec<f64>) -> f64 {
+    xs.sort_by(f64::total_cmp);
+    xs[xs.len() / 2]
+}
+
+fn time_ms(repeats: usize, mut f: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<f64> {
+    f()?; // warm-up
+    let mut times = Vec::with_capacity(repeats);
+    for _ in 0..repeats.max(1) {
+        let t = Instant::now();
+        f()?;
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    Ok(median(times))
+}
+
+/// Runs the sgemm and memory-read probes.
+pub fn probes() -> anyhow::Result<Probes> {
+    let n = 1024;
+    let a = Tensor::ones((n, n), DType::F32, &Device::Cpu)?;
+    let b = Tensor::ones((n, n), DType::F32, &Device::Cpu)?;
+    let ms = time_ms(7, || {
+        a.matmul(&b)?;
+        Ok(())
+    })?;
+    let sgemm_gflops = 2.0 * (n * n * n) as f64 / (ms * 1e6);
+    // Sixteen independent accumulators so the loop vectorises and is not latency bound.
+    let buf: Vec<f32> = (0..64 << 20).map(|i| (i % 7) as f32).collect();
+    let mut sink = 0f32;
+    let ms = time_ms(5, || {
+        let mut acc = [0f32; 16];
+        for chunk in buf.chunks_exact(16) {
+            for (a, x) in acc.iter_mut().zip(chunk) {
+                *a += x;
+            }
+        }
+        sink += acc.iter().sum::<f32>();
+        Ok(())
+    })?;
+    std::hint::black_box(sink);
+    Ok(Probes {
+        threads: candle_core::utils::get_num_threads(),
+        sgemm_gflops,
+        read_gbs: (buf.len() * 4) as f64 / (ms * 1e6),
+    })
 }
 
 fn resolve(name: &str) -> anyhow::Result<ModelConfig> {
@@ -57,39 +151,34 @@ fn resolve(name: &str) -> anyhow::Result<ModelConfig> {
     })
 }
 
-fn median(mut xs: Vec<f64>) -> f64 {
-    xs.sort_by(f64::total_cmp);
-    xs[xs.len() / 2]
-}
-
-/// Runs the benchmark and prints a table.
-pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
-    println!(
-        "| config | U-Net params | sampler | batch | ms per replan (median) | ms per episode |"
-    );
-    println!("|---|---|---|---|---|---|");
-    for name in &args.configs {
-        let cfg = resolve(name)?;
-        cfg.validate()?;
-        let store = ParamStore::new(0);
-        let model = SkillDiffuser::new(store.var_builder(), &cfg, UnetWeights::Ema)?;
-        let params = store.count(&["ema_unet."]);
-        let d = cfg.observation.latent_dim();
-        let tokens = Tensor::zeros(
-            (8, cfg.language.hidden_size),
-            candle_core::DType::F32,
-            &Device::Cpu,
-        )?;
-        let inst = Arc::new(InstructionEmbedding {
-            tokens,
-            pooled: vec![],
-        });
-        let mut samplers = Vec::new();
-        if params <= args.ddpm_max_params {
-            samplers.push(Sampler::Ddpm);
-        }
-        samplers.extend(args.ddim_steps.iter().map(|&k| Sampler::Ddim { steps: k }));
-        for sampler in samplers {
+/// Times every cell of one model configuration.
+fn bench_config(name: &str, args: &BenchArgs, probes: &Probes) -> anyhow::Result<Vec<Row>> {
+    let cfg = resolve(name)?;
+    cfg.validate()?;
+    let store = ParamStore::new(0);
+    let unet_params = store_params(&store, &cfg)?;
+    let d = cfg.observation.latent_dim();
+    let tokens = Tensor::zeros((8, cfg.language.hidden_size), DType::F32, &Device::Cpu)?;
+    let inst = Arc::new(InstructionEmbedding {
+        tokens,
+        pooled: vec![],
+    });
+    let mut samplers = Vec::new();
+    if unet_params <= args.ddpm_max_params {
+        samplers.push(Sampler::Ddpm);
+    }
+    samplers.extend(args.ddim_steps.iter().map(|&k| Sampler::Ddim { steps: k }));
+    let guided = cfg.diffusion.guidance_weight != 1.0;
+    let mut rows = Vec::new();
+    for &precision in &args.weights {
+        let mut model = SkillDiffuser::new(store.var_builder(), &cfg, UnetWeights::Ema)?;
+        model.freeze_unet(precision)?;
+        let (macs, bytes) = model.unet.cost_per_sample(cfg.horizon);
+        for &sampler in &samplers {
+            let steps = match sampler {
+                Sampler::Ddpm => cfg.diffusion.schedule.timesteps,
+                Sampler::Ddim { steps } => steps,
+            };
             for &b in &args.batches {
                 let inputs = || -> Vec<StepInput> {
                     (0..b)
@@ -101,25 +190,91 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
                         })
                         .collect()
                 };
-                plan_step(&model, sampler, inputs())?; // warm-up
-                let mut times = Vec::new();
-                for _ in 0..args.repeats.max(1) {
-                    let t = Instant::now();
+                let ms = time_ms(args.repeats, || {
                     plan_step(&model, sampler, inputs())?;
-                    times.push(t.elapsed().as_secs_f64() * 1e3);
-                }
-                let ms = median(times);
-                let label = match sampler {
-                    Sampler::Ddpm => format!("DDPM-{}", cfg.diffusion.schedule.timesteps),
-                    Sampler::Ddim { steps } => format!("DDIM-{steps}"),
-                };
-                println!(
-                    "| {name} | {:.2} M | {label} | {b} | {ms:.1} | {:.1} |",
-                    params as f64 / 1e6,
-                    ms / b as f64
+                    Ok(())
+                })?;
+                let samples = b * if guided { 2 } else { 1 };
+                let gflop = (steps * samples * 2 * macs) as f64 / 1e9;
+                let gb = (steps * bytes) as f64 / 1e9;
+                let (flop_ms, read_ms) = (
+                    gflop / probes.sgemm_gflops * 1e3,
+                    gb / probes.read_gbs * 1e3,
                 );
+                let floor_ms = flop_ms.max(read_ms);
+                rows.push(Row {
+                    config: name.into(),
+                    unet_params,
+                    weights: precision,
+                    sampler: match sampler {
+                        Sampler::Ddpm => format!("DDPM-{steps}"),
+                        Sampler::Ddim { .. } => format!("DDIM-{steps}"),
+                    },
+                    batch: b,
+                    ms_per_replan: ms,
+                    ms_per_denoise_step: ms / steps as f64,
+                    gflop_per_replan: gflop,
+                    gb_per_replan: gb,
+                    gflops: gflop / ms * 1e3,
+                    gbs: gb / ms * 1e3,
+                    bound: if read_ms >= flop_ms {
+                        "bandwidth"
+                    } else {
+                        "flops"
+                    },
+                    floor_ms,
+                    times_floor: ms / floor_ms,
+                });
+                print_row(rows.last().expect("just pushed"));
             }
         }
+    }
+    Ok(rows)
+}
+
+fn store_params(store: &ParamStore, cfg: &ModelConfig) -> anyhow::Result<usize> {
+    SkillDiffuser::new(store.var_builder(), cfg, UnetWeights::Ema)?;
+    Ok(store.count(&["ema_unet."]))
+}
+
+fn print_row(r: &Row) {
+    println!(
+        "| {} | {:.2} M | {:?} | {} | {} | {:.1} | {:.2} | {:.1} | {:.1} | {} | {:.1} | {:.2} |",
+        r.config,
+        r.unet_params as f64 / 1e6,
+        r.weights,
+        r.sampler,
+        r.batch,
+        r.ms_per_replan,
+        r.ms_per_denoise_step,
+        r.gflops,
+        r.gbs,
+        r.bound,
+        r.floor_ms,
+        r.times_floor
+    );
+}
+
+/// Runs the probes and the benchmark, prints a table, optionally writes JSON.
+pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
+    let p = probes()?;
+    println!(
+        "machine ({} matmul thread(s)): sgemm 1024³ {:.0} GFLOP/s, sequential read 256 MiB {:.1} GB/s\n",
+        p.threads, p.sgemm_gflops, p.read_gbs
+    );
+    println!(
+        "| config | U-Net params | weights | sampler | batch | ms per replan | ms per denoise step \
+         | GFLOP/s | GB/s | bound | floor ms | × floor |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+    let mut rows = Vec::new();
+    for name in &args.configs {
+        rows.extend(bench_config(name, args, &p)?);
+    }
+    if let Some(path) = &args.json {
+        let doc = serde_json::json!({"probes": p, "rows": rows});
+        std::fs::write(path, serde_json::to_string_pretty(&doc)? + "\n")?;
+        println!("\nwrote {}", path.display());
     }
     Ok(())
 }

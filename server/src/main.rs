@@ -3,6 +3,7 @@
 use clap::{Parser, Subcommand};
 use skilldiffuser::bench::BenchArgs;
 use skilldiffuser::policy::language::{LanguageEncoder, default_dir};
+use skilldiffuser::policy::packed::WeightPrecision;
 use skilldiffuser::serve::ServeConfig;
 use skilldiffuser::train::{TrainJob, train};
 use std::path::PathBuf;
@@ -82,6 +83,10 @@ struct ServeArgs {
     /// Warm-up plans before health reports SERVING.
     #[arg(long, env = "SKILLDIFFUSER_WARMUP_RUNS", default_value_t = 1)]
     warmup_runs: usize,
+    /// Precision of the planning U-Net's weights (bf16 halves the bytes streamed per denoising
+    /// step; see docs/speed.md for its cost in plan error and success).
+    #[arg(long, env = "SKILLDIFFUSER_WEIGHTS", value_enum, default_value_t = WeightPrecision::F32)]
+    weights: WeightPrecision,
     /// Seconds in-flight requests and open streams get after SIGTERM/ctrl-c.
     #[arg(
         long,
@@ -227,6 +232,7 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
     cfg.max_instruction_bytes = a.max_instruction_bytes;
     cfg.max_message_bytes = a.max_message_bytes;
     cfg.warmup_runs = a.warmup_runs;
+    cfg.weights = a.weights;
     cfg.shutdown_grace = std::time::Duration::from_secs_f64(a.shutdown_grace_secs);
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)

@@ -3,6 +3,7 @@
 mod common;
 
 use skilldiffuser::policy::checkpoint::{self, LoadedModel};
+use skilldiffuser::policy::packed::WeightPrecision;
 use skilldiffuser::policy::planner::{EpisodeState, Observation, StepInput, StepOutput, plan_step};
 use skilldiffuser::policy::{Sampler, SkillDiffuser};
 use std::path::PathBuf;
@@ -70,6 +71,30 @@ fn skills_separate_the_instructions_and_conditioning_drives_the_actions() {
         err_cut > 0.35,
         "without conditioning the error should exceed the bound, got {err_cut}"
     );
+}
+
+#[test]
+fn the_frozen_planner_plans_what_the_trained_network_plans() {
+    // What the server runs (packed weights, fused ops) against the network training built.
+    let model = checkpoint::load(&trained().1).unwrap().model;
+    let seeds: Vec<u64> = (0..8).collect();
+    for sampler in [Sampler::Ddpm, Sampler::Ddim { steps: 5 }] {
+        let want = first_steps(&model, sampler, common::LEFT, &seeds);
+        for (precision, tol) in [(WeightPrecision::F32, 1e-3), (WeightPrecision::Bf16, 0.1)] {
+            let mut frozen = checkpoint::load(&trained().1).unwrap().model;
+            frozen.freeze_unet(precision).unwrap();
+            let got = first_steps(&frozen, sampler, common::LEFT, &seeds);
+            for (g, w) in got.iter().zip(&want) {
+                assert_eq!(g.skill, w.skill);
+                let err = g.action.iter().zip(&w.action).map(|(a, b)| (a - b).abs());
+                let err = err.fold(0f32, f32::max);
+                assert!(
+                    err < tol,
+                    "{sampler:?} {precision:?}: action differs by {err}"
+                );
+            }
+        }
+    }
 }
 
 #[test]

@@ -1,9 +1,15 @@
 //! Channels-last 1-D layers of the temporal U-Net: `(B, L, C)` convolution as im2col + one
 //! matmul, GroupNorm, and the Conv → GroupNorm → Mish block.
+//!
+//! Each layer has a [`frozen`](Conv::frozen) twin for planning: the same function over packed
+//! weights and fused forward-only ops ([`super::inference_ops`]), with no gradient.
 
+use super::inference_ops::{GroupNormMish, PackedConv};
 use super::layers::mish;
+use super::packed::{PackedMatrix, WeightPrecision};
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
+use std::sync::Arc;
 
 /// A 1-D convolution over `(B, L, C)` sequences, as im2col + one matmul.
 ///
@@ -17,6 +23,8 @@ pub struct Conv {
     bias: Tensor,
     k: usize,
     pad: (usize, usize),
+    /// Set on a frozen copy: the weight and bias packed for [`PackedConv`].
+    packed: Option<Arc<PackedMatrix>>,
 }
 
 impl Conv {
@@ -51,6 +59,78 @@ impl Conv {
             bias,
             k,
             pad,
+            packed: None,
+        })
+    }
+
+    /// A forward-only copy over packed weights (snapshot of the current values).
+    pub fn frozen(&self, precision: WeightPrecision) -> Result<Self> {
+        let (k, c_in, c_out) = self.weight.dims3()?;
+        let w = self.weight.flatten_all()?.to_vec1::<f32>()?; // (k·C_in, C_out) row-major
+        let b = self.bias.to_vec1::<f32>()?;
+        Ok(Self {
+            packed: Some(Arc::new(PackedMatrix::new(
+                &w,
+                &b,
+                k * c_in,
+                c_out,
+                precision,
+            ))),
+            ..self.clone()
+        })
+    }
+
+    /// A frozen `k = 1` convolution computing `linear` on `(B, L, C_in)`: how planning runs the
+    /// U-Net's embedding projections over packed weights too.
+    pub fn frozen_linear(linear: &candle_nn::Linear, precision: WeightPrecision) -> Result<Self> {
+        let w = linear.weight().t()?.contiguous()?; // (C_in, C_out)
+        let (c_in, c_out) = w.dims2()?;
+        let bias = match linear.bias() {
+            Some(b) => b.clone(),
+            None => Tensor::zeros(c_out, w.dtype(), w.device())?,
+        };
+        Self {
+            weight: w.reshape((1, c_in, c_out))?,
+            bias,
+            k: 1,
+            pad: (0, 0),
+            packed: None,
+        }
+        .frozen(precision)
+    }
+
+    /// Bytes of weights a frozen forward streams (0 before freezing).
+    pub fn packed_bytes(&self) -> usize {
+        self.packed.as_ref().map_or(0, |p| p.bytes())
+    }
+
+    /// Multiply-adds per output position: `k · C_in · C_out`.
+    pub fn macs_per_position(&self) -> usize {
+        self.weight.elem_count()
+    }
+
+    /// The convolution at stride 2: outputs at even positions only.
+    pub fn forward_stride2(&self, xs: &Tensor) -> Result<Tensor> {
+        if let Some(packed) = &self.packed {
+            return self.packed_forward(packed, xs, 2);
+        }
+        // Training: stride 1, then every other output kept (all ops have a backward).
+        let h = self.forward(xs)?;
+        let (b, l, c) = h.dims3()?;
+        h.reshape((b, l / 2, 2, c))?.narrow(2, 0, 1)?.squeeze(2)
+    }
+
+    fn packed_forward(
+        &self,
+        packed: &Arc<PackedMatrix>,
+        xs: &Tensor,
+        stride: usize,
+    ) -> Result<Tensor> {
+        let xs = xs.pad_with_zeros(1, self.pad.0, self.pad.1)?.contiguous()?;
+        xs.apply_op1_no_bwd(&PackedConv {
+            packed: packed.clone(),
+            kernel: self.k,
+            stride,
         })
     }
 }
@@ -58,6 +138,9 @@ impl Conv {
 impl Module for Conv {
     /// `(B, L, C_in)` → `(B, L + pad − k + 1, C_out)`.
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        if let Some(packed) = &self.packed {
+            return self.packed_forward(packed, xs, 1);
+        }
         let (b, _, c_in) = xs.dims3()?;
         let xs = if self.pad != (0, 0) {
             xs.pad_with_zeros(1, self.pad.0, self.pad.1)?
@@ -124,6 +207,8 @@ impl Module for GroupNorm {
 pub struct ConvBlock {
     conv: Conv,
     norm: GroupNorm,
+    /// Set on a frozen copy: the norm and activation as one op.
+    fused: Option<Arc<GroupNormMish>>,
 }
 
 impl ConvBlock {
@@ -139,12 +224,35 @@ impl ConvBlock {
         Ok(Self {
             conv: Conv::new(c_in, c_out, kernel, (p, p), vb.pp("conv"))?,
             norm: GroupNorm::new(groups, c_out, vb.pp("norm"))?,
+            fused: None,
         })
+    }
+
+    /// A forward-only copy: packed conv, fused GroupNorm → Mish.
+    pub fn frozen(&self, precision: WeightPrecision) -> Result<Self> {
+        Ok(Self {
+            conv: self.conv.frozen(precision)?,
+            norm: self.norm.clone(),
+            fused: Some(Arc::new(GroupNormMish {
+                weight: self.norm.weight.to_vec1()?,
+                bias: self.norm.bias.to_vec1()?,
+                groups: self.norm.groups,
+            })),
+        })
+    }
+
+    /// The block's convolution.
+    pub fn conv(&self) -> &Conv {
+        &self.conv
     }
 }
 
 impl Module for ConvBlock {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        mish(&self.norm.forward(&self.conv.forward(xs)?)?)
+        let h = self.conv.forward(xs)?;
+        match &self.fused {
+            Some(op) => h.apply_op1_no_bwd(op.as_ref()),
+            None => mish(&self.norm.forward(&h)?),
+        }
     }
 }

@@ -8,6 +8,7 @@ use super::config::ModelConfig;
 use super::encoders::ObservationEncoder;
 use super::inverse_dynamics::InverseDynamics;
 use super::normalizer::LimitsNormalizer;
+use super::packed::WeightPrecision;
 use super::schedule::Schedule;
 use super::skill_predictor::SkillPredictor;
 use super::unet1d::TemporalUnet;
@@ -86,5 +87,12 @@ impl SkillDiffuser {
             delta_norm: LimitsNormalizer::new(d, vb.pp("normalizer.delta"))?,
             schedule: Schedule::new(&cfg.diffusion.schedule),
         })
+    }
+
+    /// Replaces the U-Net by its forward-only twin over packed weights (what planning runs;
+    /// see [`TemporalUnet::frozen`]). Training must not use the model afterwards.
+    pub fn freeze_unet(&mut self, precision: WeightPrecision) -> Result<()> {
+        self.unet = self.unet.frozen(precision)?;
+        Ok(())
     }
 }

@@ -9,6 +9,7 @@
 
 use super::conv1d::{Conv, ConvBlock};
 use super::layers::{Mlp2, mish};
+use super::packed::WeightPrecision;
 use candle_core::{D, DType, Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
@@ -71,6 +72,8 @@ struct ResidualBlock {
     block1: ConvBlock,
     block2: ConvBlock,
     emb_proj: Linear,
+    /// Set on a frozen copy: `emb_proj` over packed weights.
+    emb_packed: Option<Conv>,
     residual: Option<Conv>,
 }
 
@@ -91,13 +94,17 @@ impl ResidualBlock {
             block1: ConvBlock::new(c_in, c_out, cfg.kernel_size, cfg.groups, vb.pp("block1"))?,
             block2: ConvBlock::new(c_out, c_out, cfg.kernel_size, cfg.groups, vb.pp("block2"))?,
             emb_proj: candle_nn::linear(emb_dim, c_out, vb.pp("emb_proj"))?,
+            emb_packed: None,
             residual,
         })
     }
 
-    /// `xs (B, L, C_in)`, `emb (B, E)` → `(B, L, C_out)`.
-    fn forward(&self, xs: &Tensor, emb: &Tensor) -> Result<Tensor> {
-        let e = self.emb_proj.forward(&mish(emb)?)?.unsqueeze(1)?; // (B, 1, C_out)
+    /// `xs (B, L, C_in)`, `emb_act = mish(emb) (B, E)` → `(B, L, C_out)`.
+    fn forward(&self, xs: &Tensor, emb_act: &Tensor) -> Result<Tensor> {
+        let e = match &self.emb_packed {
+            Some(packed) => packed.forward(&emb_act.unsqueeze(1)?)?,
+            None => self.emb_proj.forward(emb_act)?.unsqueeze(1)?,
+        }; // (B, 1, C_out)
         let h = self
             .block2
             .forward(&self.block1.forward(xs)?.broadcast_add(&e)?)?;
@@ -106,6 +113,45 @@ impl ResidualBlock {
             None => xs.clone(),
         };
         h + r
+    }
+
+    fn frozen(&self, precision: WeightPrecision) -> Result<Self> {
+        Ok(Self {
+            block1: self.block1.frozen(precision)?,
+            block2: self.block2.frozen(precision)?,
+            emb_proj: self.emb_proj.clone(),
+            emb_packed: Some(Conv::frozen_linear(&self.emb_proj, precision)?),
+            residual: self
+                .residual
+                .as_ref()
+                .map(|r| r.frozen(precision))
+                .transpose()?,
+        })
+    }
+
+    /// Multiply-adds per sample at sequence length `l`, and bytes of weights a frozen forward reads.
+    fn cost(&self, l: usize) -> (usize, usize) {
+        let convs = [
+            Some(self.block1.conv()),
+            Some(self.block2.conv()),
+            self.residual.as_ref(),
+        ];
+        let macs = convs
+            .iter()
+            .flatten()
+            .map(|c| c.macs_per_position() * l)
+            .sum::<usize>()
+            + self.emb_proj.weight().elem_count();
+        let emb = self.emb_packed.as_ref().map_or(0, |c| c.packed_bytes());
+        (
+            macs,
+            convs
+                .iter()
+                .flatten()
+                .map(|c| c.packed_bytes())
+                .sum::<usize>()
+                + emb,
+        )
     }
 }
 
@@ -222,7 +268,8 @@ impl TemporalUnet {
         // 1. embeddings: time ⊕ masked Λ(z)
         let t_emb = self.time_mlp.forward(&sinusoidal_embedding(t, self.dim)?)?;
         let c_emb = self.cond_mlp.forward(cond)?.broadcast_mul(cond_mask)?;
-        let emb = Tensor::cat(&[t_emb, c_emb], D::Minus1)?; // (B, 2·dim)
+        // Every residual block reads mish(emb): computed once here.
+        let emb = mish(&Tensor::cat(&[t_emb, c_emb], D::Minus1)?)?; // (B, 2·dim)
         // 2. down path, keeping skips
         let mut h = x.clone(); // (B, H, D): channels last throughout
         let mut skips = Vec::with_capacity(self.downs.len());
@@ -230,12 +277,7 @@ impl TemporalUnet {
             h = level.res2.forward(&level.res1.forward(&h, &emb)?, &emb)?;
             skips.push(h.clone());
             if let Some(down) = &level.down {
-                let (b, l, c) = h.dims3()?;
-                h = down
-                    .forward(&h)?
-                    .reshape((b, l / 2, 2, c))?
-                    .narrow(2, 0, 1)?
-                    .squeeze(2)?;
+                h = down.forward_stride2(&h)?;
             }
         }
         // 3. middle
@@ -257,6 +299,70 @@ impl TemporalUnet {
         }
         // 5. output
         self.final_conv.forward(&self.final_block.forward(&h)?)
+    }
+
+    /// A forward-only copy for planning: convolutions over packed weights (a snapshot of the
+    /// current values, in `precision`), GroupNorm → Mish fused. No gradient flows through it.
+    pub fn frozen(&self, precision: WeightPrecision) -> Result<Self> {
+        let down = |l: &DownLevel| -> Result<DownLevel> {
+            Ok(DownLevel {
+                res1: l.res1.frozen(precision)?,
+                res2: l.res2.frozen(precision)?,
+                down: l.down.as_ref().map(|c| c.frozen(precision)).transpose()?,
+            })
+        };
+        let up = |l: &UpLevel| -> Result<UpLevel> {
+            Ok(UpLevel {
+                res1: l.res1.frozen(precision)?,
+                res2: l.res2.frozen(precision)?,
+                up: l.up.as_ref().map(|c| c.frozen(precision)).transpose()?,
+            })
+        };
+        Ok(Self {
+            time_mlp: self.time_mlp.clone(),
+            cond_mlp: self.cond_mlp.clone(),
+            downs: self.downs.iter().map(down).collect::<Result<_>>()?,
+            mid1: self.mid1.frozen(precision)?,
+            mid2: self.mid2.frozen(precision)?,
+            ups: self.ups.iter().map(up).collect::<Result<_>>()?,
+            final_block: self.final_block.frozen(precision)?,
+            final_conv: self.final_conv.frozen(precision)?,
+            dim: self.dim,
+        })
+    }
+
+    /// Per forward of one sample over a `horizon`-long plan: multiply-adds in convolutions and
+    /// the blocks' embedding projections (the rest is negligible), and bytes of weights a frozen
+    /// forward streams whatever the batch (0 for the convolutions of an unfrozen network).
+    pub fn cost_per_sample(&self, horizon: usize) -> (usize, usize) {
+        let (mut macs, mut bytes) = (0, 0);
+        let mut add = |(m, b): (usize, usize)| {
+            macs += m;
+            bytes += b;
+        };
+        let conv = |c: &Conv, l: usize| (c.macs_per_position() * l, c.packed_bytes());
+        let mut l = horizon;
+        for level in &self.downs {
+            add(level.res1.cost(l));
+            add(level.res2.cost(l));
+            if let Some(down) = &level.down {
+                l /= 2;
+                add(conv(down, l));
+            }
+        }
+        add(self.mid1.cost(l));
+        add(self.mid2.cost(l));
+        for level in &self.ups {
+            add(level.res1.cost(l));
+            add(level.res2.cost(l));
+            if let Some(up) = &level.up {
+                l *= 2;
+                add(conv(up, l));
+            }
+        }
+        add(conv(self.final_block.conv(), l));
+        add(conv(&self.final_conv, l));
+        (macs, bytes)
     }
 }
 
@@ -281,6 +387,38 @@ mod tests {
         let n = store.count(&[""]);
         assert!((55_000_000..62_000_000).contains(&n), "{n}");
         assert!(UNetConfig::default().validate(6).is_err());
+        Ok(())
+    }
+
+    #[test]
+    fn the_frozen_network_computes_the_same_function() -> Result<()> {
+        let store = ParamStore::new(3);
+        let cfg = UNetConfig {
+            dim: 32,
+            dim_mults: vec![1, 2, 4],
+            ..Default::default()
+        };
+        let unet = TemporalUnet::new(39, 16, &cfg, store.var_builder())?;
+        let mut rng = crate::policy::rng::Rng::new(0);
+        let x = Tensor::from_vec(rng.normal_vec(3 * 8 * 39), (3, 8, 39), &Device::Cpu)?;
+        let z = Tensor::from_vec(rng.normal_vec(3 * 16), (3, 16), &Device::Cpu)?;
+        let t = Tensor::new(&[0u32, 17, 199], &Device::Cpu)?;
+        let m = Tensor::new(&[[1f32], [0.], [1.]], &Device::Cpu)?;
+        let want = unet.forward(&x, &t, &z, &m)?;
+        let scale = want.abs()?.max_all()?.to_scalar::<f32>()?;
+        for (precision, tol) in [(WeightPrecision::F32, 1e-4), (WeightPrecision::Bf16, 2e-2)] {
+            let got = unet.frozen(precision)?.forward(&x, &t, &z, &m)?;
+            let err = (got - &want)?.abs()?.max_all()?.to_scalar::<f32>()?;
+            assert!(
+                err <= tol * scale,
+                "{precision:?}: max error {err} (output scale {scale})"
+            );
+        }
+        let (macs, bytes) = unet.frozen(WeightPrecision::F32)?.cost_per_sample(8);
+        assert!(
+            macs > 0 && bytes > 4 * store.count(&[""]) / 2,
+            "{macs} {bytes}"
+        );
         Ok(())
     }
 

@@ -8,6 +8,7 @@
 use super::error::ServeError;
 use crate::policy::checkpoint::{self, LoadedModel};
 use crate::policy::language::{InstructionEmbedding, LanguageEncoder};
+use crate::policy::packed::WeightPrecision;
 use crate::policy::planner::{StageTimes, StepInput, StepOutput, plan_step};
 use crate::policy::{EpisodeState, Observation, Sampler};
 use std::path::PathBuf;
@@ -79,6 +80,8 @@ pub struct BackendConfig {
     pub language_encoder: PathBuf,
     /// Warm-up plans to run before reporting ready.
     pub warmup_runs: usize,
+    /// Precision of the planning U-Net's packed weights.
+    pub weights: WeightPrecision,
 }
 
 impl Backend {
@@ -135,7 +138,8 @@ impl Backend {
 }
 
 fn load(cfg: &BackendConfig) -> anyhow::Result<(LoadedModel, LanguageEncoder, ModelInfo)> {
-    let loaded = checkpoint::load(&cfg.checkpoint)?;
+    let mut loaded = checkpoint::load(&cfg.checkpoint)?;
+    loaded.model.freeze_unet(cfg.weights)?;
     let max_tokens = loaded.model.cfg.language.max_tokens;
     let encoder = LanguageEncoder::load(&cfg.language_encoder, max_tokens)?;
     let want = &loaded.config.language_encoder;

@@ -15,6 +15,7 @@ pub mod grpc;
 pub mod metrics;
 pub mod pb;
 
+use crate::policy::packed::WeightPrecision;
 use backend::{Backend, BackendConfig};
 use std::future::Future;
 use std::path::PathBuf;
@@ -45,6 +46,8 @@ pub struct ServeConfig {
     pub max_message_bytes: usize,
     /// Warm-up plans before reporting SERVING.
     pub warmup_runs: usize,
+    /// Precision of the planning U-Net's packed weights.
+    pub weights: WeightPrecision,
     /// After a shutdown signal, how long in-flight requests and open streams may take.
     pub shutdown_grace: Duration,
 }
@@ -63,6 +66,7 @@ impl ServeConfig {
             max_instruction_bytes: 1024,
             max_message_bytes: 8 << 20,
             warmup_runs: 1,
+            weights: WeightPrecision::F32,
             shutdown_grace: Duration::from_secs(10),
         }
     }
@@ -88,6 +92,7 @@ pub async fn serve(
         checkpoint: cfg.checkpoint.clone(),
         language_encoder: cfg.language_encoder.clone(),
         warmup_runs: cfg.warmup_runs,
+        weights: cfg.weights,
     });
     let batcher = batcher::Batcher::spawn(backend.clone(), cfg.max_batch_size, cfg.max_batch_wait);
     let evicted = metrics.evicted_episodes.clone();
