@@ -1,4 +1,5 @@
-"""Command-line entry points: ``skilldiffuser-collect`` and ``skilldiffuser-eval``."""
+"""Command-line entry points: ``skilldiffuser-collect`` and ``skilldiffuser-eval`` (suites ``mt10``,
+``lorel`` and, for evaluation, ``lorel-compose``)."""
 
 from __future__ import annotations
 
@@ -23,7 +24,18 @@ def collect_main(argv: list[str] | None = None) -> int:
     m.add_argument("--skip-failed", action="store_true",
                    help="drop failed demonstrations instead of flagging them")
     m.add_argument("--tasks", nargs="*", default=None, help="subset of MT10 tasks (default: all ten)")
+    lo = sub.add_parser("lorel", help="LOReL-style random play, labelled in hindsight")
+    lo.add_argument("--out", type=pathlib.Path, required=True, help="dataset directory to write")
+    lo.add_argument("--episodes", type=int, default=2000, help="episodes to play (unlabelled ones dropped)")
+    lo.add_argument("--seed", type=int, default=0)
+    lo.add_argument("--observation", choices=["state", "image"], default="state")
+    lo.add_argument("--size", type=int, default=64, help="image side in pixels")
+    lo.add_argument("--workers", type=int, default=2)
+    lo.add_argument("--bias", type=float, default=0.0,
+                    help="share of episodes of object-directed play (noisy experts of random motions)")
     a = p.parse_args(argv)
+    if a.suite == "lorel":
+        return _collect_lorel(a)
     from .collect import CollectConfig, collect_mt10  # noqa: PLC0415
     from .envs.metaworld import MT10_TASKS  # noqa: PLC0415
 
@@ -41,8 +53,54 @@ def collect_main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def _collect_lorel(a: argparse.Namespace) -> int:
+    from .collect_lorel import LorelCollectConfig, collect_lorel, label_statistics  # noqa: PLC0415
+
+    cfg = LorelCollectConfig(out=a.out, episodes=a.episodes, seed=a.seed, observation=a.observation,
+                             size=a.size, workers=a.workers, bias=a.bias)
+    print(label_statistics(collect_lorel(cfg)))
+    print(f"wrote {a.out / 'manifest.json'}")
+    return 0
+
+
+def _lorel_parser(sub, name: str, help_text: str, steps: int) -> None:
+    m = sub.add_parser(name, help=help_text)
+    m.add_argument("--server", default="127.0.0.1:50051")
+    m.add_argument("--expert", action="store_true", help="run the scripted experts instead of a server")
+    m.add_argument("--repeats", type=int, default=5, help="episodes per instruction per seed")
+    m.add_argument("--seeds", type=int, nargs="+", default=[0])
+    m.add_argument("--tasks", nargs="*", default=None, help="subset of the tasks (their seen phrasing)"
+                   if name == "lorel" else "subset of the compositions (their instructions)")
+    if name == "lorel":
+        m.add_argument("--categories", nargs="*", default=None,
+                       help="subset of: seen, 'unseen verb', 'unseen noun', 'unseen verb+noun', human")
+    m.add_argument("--workers", type=int, default=2, help="environments stepping in parallel")
+    m.add_argument("--max-steps", type=int, default=None, help=f"episode length (default {steps})")
+    m.add_argument("--stream", action="store_true", help="run episodes over PlanStream")
+    m.add_argument("--ddim-steps", type=int, default=None, help="override the server's sampler with DDIM-k")
+    m.add_argument("--montage", type=pathlib.Path, default=None,
+                   help="also write a PNG of each task's first and last frame under its expert")
+    m.add_argument("--out", type=pathlib.Path, default=pathlib.Path(f"runs/eval-{name}"),
+                   help="results directory")
+
+
+def _eval_lorel(a: argparse.Namespace) -> int:
+    from .evaluate_lorel import LorelEvalConfig, evaluate_lorel, expert_montage  # noqa: PLC0415
+
+    cfg = LorelEvalConfig(server=None if a.expert else a.server, suite=a.suite, repeats=a.repeats,
+                          seeds=tuple(a.seeds), tasks=tuple(a.tasks) if a.tasks else None,
+                          categories=tuple(a.categories) if getattr(a, "categories", None) else None,
+                          workers=a.workers,
+                          max_steps=a.max_steps, stream=a.stream, ddim_steps=a.ddim_steps, expert=a.expert,
+                          out=a.out)
+    evaluate_lorel(cfg)
+    if a.montage:
+        print(f"wrote {expert_montage(a.montage, suite=a.suite)}")
+    return 0
+
+
 def eval_main(argv: list[str] | None = None) -> int:
-    """``skilldiffuser-eval mt10 --server ADDR [...]``."""
+    """``skilldiffuser-eval mt10 | lorel | lorel-compose --server ADDR [...]``."""
     p = argparse.ArgumentParser(prog="skilldiffuser-eval")
     sub = p.add_subparsers(dest="suite", required=True)
     m = sub.add_parser("mt10", help="success rates on Meta-World MT10 against a running server")
@@ -58,7 +116,11 @@ def eval_main(argv: list[str] | None = None) -> int:
     m.add_argument("--camera", default="corner", help="camera of image observations (image models)")
     m.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/eval-mt10"),
                    help="results directory")
+    _lorel_parser(sub, "lorel", "the 77 LOReL instructions × repeats, 20 steps (Tables 1–2)", 20)
+    _lorel_parser(sub, "lorel-compose", "the 12 LOReL compositions × repeats, 40 steps", 40)
     a = p.parse_args(argv)
+    if a.suite in ("lorel", "lorel-compose"):
+        return _eval_lorel(a)
     from .evaluate import EvalConfig, evaluate_mt10  # noqa: PLC0415
 
     instructions = json.loads(a.instructions.read_text()) if a.instructions else None

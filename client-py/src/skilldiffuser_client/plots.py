@@ -72,12 +72,14 @@ def skill_word_matrix(records: Iterable[Mapping], num_skills: int | None = None)
     return dict(words=words, skills=list(range(k_rows)), counts=counts.tolist(), frequency=freq.tolist())
 
 
-def success_bar_chart(results: Mapping, path: str | pathlib.Path) -> pathlib.Path:
+def success_bar_chart(results: Mapping, path: str | pathlib.Path, title: str | None = None) -> pathlib.Path:
     """Per-task success rate bars with 95% Wilson-interval error bars and the average (mean of the
     per-task rates) as a dashed line; writes a PNG to ``path`` and returns it.
 
     ``results`` is what :func:`skilldiffuser_client.evaluate.evaluate_mt10` returns (``tasks``:
-    task → ``{rate, ci, n}``; ``overall``: ``{rate}``).
+    task → ``{rate, ci, n}``; ``overall``: ``{rate}``), or any mapping of that shape (the LOReL
+    evaluation also charts its rephrase categories this way). ``title`` replaces "MT10 success
+    rates — <model>".
     """
     path = pathlib.Path(path)
     tasks = list(results["tasks"])
@@ -103,8 +105,10 @@ def success_bar_chart(results: Mapping, path: str | pathlib.Path) -> pathlib.Pat
     ax.set_ylabel("success rate (%)")
     ns = sorted({int(results["tasks"][t]["n"]) for t in tasks})
     per = f"{ns[0]} episodes per task" if len(ns) == 1 else "episodes per task vary"
-    model = results.get("server", {}).get("model_id", "")
-    ax.set_title(f"MT10 success rates{f' — {model}' if model else ''} ({per})")
+    if title is None:
+        model = results.get("server", {}).get("model_id", "")
+        title = f"MT10 success rates{f' — {model}' if model else ''}"
+    ax.set_title(f"{title} ({per})")
     ax.legend(loc="upper center", ncols=2, fontsize="small", frameon=False)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
@@ -150,4 +154,29 @@ def skill_heatmap(records: Iterable[Mapping], path: str | pathlib.Path,
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, format="png", dpi=120)
+    return path
+
+
+def frame_montage(rows: Iterable[tuple[str, list[np.ndarray]]], path: str | pathlib.Path,
+                  columns: Iterable[str] = ()) -> pathlib.Path:
+    """A grid of RGB frames (uint8 ``(H, W, 3)``): one row per ``(label, frames)``, column titles
+    ``columns``; writes a PNG to ``path`` and returns it."""
+    path = pathlib.Path(path)
+    rows = list(rows)
+    columns = list(columns)
+    ncol = max(len(f) for _, f in rows)
+    fig = _figure(1.9 * ncol + 0.4, 2.0 * len(rows) + 0.5)
+    for i, (label, frames) in enumerate(rows):
+        for j, frame in enumerate(frames):
+            ax = fig.add_subplot(len(rows), ncol, i * ncol + j + 1)
+            ax.imshow(frame, interpolation="nearest")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if i == 0 and j < len(columns):
+                ax.set_title(columns[j], fontsize=8)
+            if j == 0:
+                ax.set_ylabel(label, fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, format="png", dpi=100)
     return path

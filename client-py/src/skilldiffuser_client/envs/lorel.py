@@ -88,8 +88,7 @@ class LorelEnv:
         self._claws = (self.model.body("rightclaw").id, self.model.body("leftclaw").id)
         self._mocap = int(self.model.body_mocapid[self.model.body("mocap").id])
         self._renderers: dict[int, object] = {}
-        if observation == "image":
-            fast_rendering(self.model, size)
+        fast_rendering(self.model, size)  # also for figures rendered from a state environment
         self.rng = np.random.default_rng()
         self.steps = 0
 

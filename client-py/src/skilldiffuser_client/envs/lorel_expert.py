@@ -179,7 +179,15 @@ class Expert:
         self._stage = 0
         self._start: np.ndarray | None = None   # the state where the current motion began
         self._target: np.ndarray | None = None  # our estimate of the mocap target
+        self._pending: np.ndarray | None = None  # the last action, until executed() says otherwise
         self._waypoints: list[Waypoint] = []
+
+    def executed(self, action: np.ndarray) -> None:
+        """Tells the expert which action was really taken (e.g. its own plus noise), so that its
+        estimate of the mocap target stays right."""
+        step = np.clip(action[:3], -1.0, 1.0) * ACTION_SCALE
+        self._target = np.clip(self._target + step, HAND_LOW, HAND_HIGH)
+        self._pending = None
 
     def act(self, state: np.ndarray) -> np.ndarray:
         """The action ``[dx, dy, dz, grip]`` for ``state``."""
@@ -188,6 +196,8 @@ class Expert:
         if self._start is None:
             self._start, self._target = state.copy(), hand.copy()
             self._waypoints = plan(self.motions[0], state)
+        elif self._pending is not None:
+            self.executed(self._pending)
         if self.motions[self._part].holds(self._start, state) and self._part + 1 < len(self.motions):
             self._part, self._stage, self._start = self._part + 1, 0, state.copy()
             self._waypoints = plan(self.motions[self._part], state)
@@ -196,5 +206,5 @@ class Expert:
         goal = self._waypoints[self._stage].at(state)
         want = np.clip(hand + LEAD * (goal - hand), HAND_LOW, HAND_HIGH)
         delta = np.clip((want - self._target) / ACTION_SCALE, -1.0, 1.0)
-        self._target = np.clip(self._target + delta * ACTION_SCALE, HAND_LOW, HAND_HIGH)
-        return np.append(delta, 1.0).astype(np.float32)  # grip +1: closed
+        self._pending = np.append(delta, 1.0).astype(np.float32)  # grip +1: closed
+        return self._pending.copy()

@@ -1,0 +1,166 @@
+"""``skilldiffuser-collect lorel``: LOReL-style play data, labelled in hindsight, as a training dataset.
+
+Each episode (LOReL ``collect_data.py``) resets the tabletop with LOReL's randomisation and takes
+20 random actions, uniform in [−1, 1]⁴. Observation t is recorded before action t (20 of each;
+the state after the last action is not an observation, as in LOReL). The label is every motion of
+:mod:`.envs.lorel_tasks` that holds from the first state to the state after the last action —
+"open drawer", "move black mug up", … — joined with " and " in random order; episodes in which
+nothing moved are dropped and counted. Every kept episode is ``success: true``; its ``task`` is the
+same motions in canonical order, and ``<key>.states`` holds the 21 states (20 + the final one), so
+episodes can be relabelled later.
+
+The phrasings are the seen phrasing of each evaluation task and, for motions no task evaluates,
+the same words ("move white mug left"): no unseen verb or noun of the evaluation (shut, pull,
+container, rotate, tap, push, dark, light, cup) ever appears in the training labels.
+
+``bias`` > 0 makes that share of the episodes object-directed play: the actions are those of the
+waypoint expert (:mod:`.envs.lorel_expert`) of a random motion (favouring those random play
+rarely makes, :data:`BIAS_WEIGHTS`), plus uniform noise of ±0.2. Pure random
+actions rarely open the drawer (it must be hooked from above) or turn the faucet right; directed
+play represents every label. The label is still whatever moved, found in hindsight.
+
+Episode i draws everything from ``default_rng([seed, i])``, so a dataset does not depend on how
+the episodes were split across worker processes.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import pathlib
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+from tqdm import tqdm
+
+from .dataset import DatasetWriter, Recorded
+from .envs.lorel import MAX_STEPS, STATE_DIM, LorelEnv
+from .envs.lorel_expert import Expert
+from .envs.lorel_tasks import MOTIONS, label, motions_between
+
+BIAS_NOISE = 0.2
+# Directed play favours the motions random play rarely makes: measured over 300 random episodes,
+# "open drawer" and "turn faucet right" were in 10% and 7% of the labels, "close drawer" and "turn
+# faucet left" in 32% and 29%, each mug direction in 10–15%.
+BIAS_WEIGHTS = {"open drawer": 4.0, "close drawer": 1.0, "turn faucet left": 0.5, "turn faucet right": 3.0}
+_BIAS_P = np.array([BIAS_WEIGHTS.get(m.phrase, 1.0) for m in MOTIONS])
+_BIAS_P = _BIAS_P / _BIAS_P.sum()
+CHUNK = 50  # episodes per job
+
+
+@dataclass(frozen=True)
+class LorelCollectConfig:
+    """What to collect."""
+
+    out: pathlib.Path
+    episodes: int = 2000  # attempted; the unlabelled ones are dropped
+    seed: int = 0
+    observation: str = "state"
+    size: int = 64
+    workers: int = 2
+    bias: float = 0.0
+
+
+def play_episode(env: LorelEnv, rng: np.random.Generator, biased: bool
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One 20-step play episode: (observations (20, …), actions (20, 4), states (21, 12)).
+
+    Biased: the waypoint expert of a random motion (drawn with :data:`BIAS_WEIGHTS`), with uniform
+    noise of ±BIAS_NOISE on every action.
+    """
+    obs, state = env.reset(rng)
+    expert = None
+    if biased:
+        expert = Expert((MOTIONS[int(rng.choice(len(MOTIONS), p=_BIAS_P))],))
+    observations, actions, states = [], [], [state]
+    for _ in range(MAX_STEPS):
+        if expert is None:
+            a = np.clip(rng.uniform(-1.0, 1.0, 4), -1.0, 1.0).astype(np.float32)
+        else:
+            a = expert.act(state) + rng.uniform(-BIAS_NOISE, BIAS_NOISE, 4)
+            a = np.clip(a, -1.0, 1.0).astype(np.float32)
+            expert.executed(a)
+        observations.append(obs)
+        actions.append(a)
+        r = env.step(a)
+        obs, state = r.observation, r.state
+        states.append(state)
+    return np.stack(observations), np.stack(actions), np.stack(states).astype(np.float32)
+
+
+def _collect_chunk(args: tuple[LorelCollectConfig, int, int]) -> list[tuple[Recorded | None, np.ndarray]]:
+    cfg, first, n = args
+    env = LorelEnv(cfg.observation, cfg.size)
+    out = []
+    try:
+        for i in range(first, first + n):
+            rng = np.random.default_rng([cfg.seed, i])
+            biased = bool(rng.uniform() < cfg.bias)
+            obs, act, states = play_episode(env, rng, biased)
+            motions = motions_between(states[0], states[-1])
+            instruction = label(motions, rng)
+            rec = None
+            if instruction is not None:
+                rec = Recorded(" and ".join(m.phrase for m in motions), instruction, obs, act, True)
+            out.append((rec, states))
+    finally:
+        env.close()
+    return out
+
+
+@dataclass
+class Collected:
+    """What a collection kept: (task, instruction) per kept episode, and how many were attempted."""
+
+    labels: list[tuple[str, str]]
+    attempted: int
+
+
+def label_statistics(c: Collected) -> str:
+    """The label table: episodes per motion (an episode counts for each motion it contains),
+    motions per episode and the dropped unlabelled episodes."""
+    per_motion = Counter(p for task, _ in c.labels for p in task.split(" and "))
+    sizes = Counter(len(task.split(" and ")) for task, _ in c.labels)
+    kept, attempted = len(c.labels), c.attempted
+    lines = [f"{'motion':24s} {'episodes':>8s} {'share':>7s}"]
+    for m in MOTIONS:
+        k = per_motion.get(m.phrase, 0)
+        lines.append(f"{m.phrase:24s} {k:8d} {100 * k / max(kept, 1):6.1f}%")
+    lines.append("motions per episode: " + ", ".join(f"{s}: {sizes[s]}" for s in sorted(sizes)))
+    lines.append(f"kept {kept} of {attempted} episodes, dropped {attempted - kept} in which nothing moved")
+    lines.append(f"distinct instructions: {len({ins for _, ins in c.labels})}")
+    return "\n".join(lines)
+
+
+def collect_lorel(cfg: LorelCollectConfig) -> Collected:
+    """Collects the dataset into ``cfg.out``; returns the kept episodes' labels."""
+    if cfg.episodes < 1 or not 0.0 <= cfg.bias <= 1.0:
+        raise ValueError("need episodes >= 1 and 0 <= bias <= 1")
+    shape = (STATE_DIM,) if cfg.observation == "state" else (cfg.size, cfg.size, 3)
+    low, high = -np.ones(4, np.float32), np.ones(4, np.float32)
+    writer = DatasetWriter(cfg.out, "lorel", shape, cfg.observation, low, high,
+                           episodes_per_shard=1000 if cfg.observation == "state" else 200)
+    jobs = [(cfg, s, min(CHUNK, cfg.episodes - s)) for s in range(0, cfg.episodes, CHUNK)]
+    kept: list[tuple[str, str]] = []
+    bar = tqdm(total=cfg.episodes, desc="collect lorel", unit="ep")
+
+    def take(chunk: list) -> None:
+        for rec, states in chunk:
+            bar.update(1)
+            if rec is not None:
+                writer.add(rec, extra={"states": states})
+                kept.append((rec.task, rec.instruction))
+        bar.set_postfix(kept=len(kept))
+
+    try:
+        if cfg.workers <= 1:
+            for j in jobs:
+                take(_collect_chunk(j))
+        else:
+            with mp.get_context("spawn").Pool(min(cfg.workers, len(jobs))) as pool:
+                for chunk in pool.imap(_collect_chunk, jobs):  # in episode order: a reproducible manifest
+                    take(chunk)
+    finally:
+        bar.close()
+    writer.close()
+    return Collected(kept, cfg.episodes)

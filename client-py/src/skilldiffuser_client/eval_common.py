@@ -1,0 +1,209 @@
+"""What the evaluations share (``skilldiffuser-eval mt10 | lorel | lorel-compose``): the server
+check, per-process connections, the episode runner over worker processes, summaries with Wilson
+intervals, the text table and the output files (results.json and the figures).
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import sys
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from .client import PolicyClient, PolicyInfo
+from .stats import wilson_interval
+
+# Per-process connections by address (worker processes keep theirs for their life).
+_CLIENTS: dict[str, PolicyClient] = {}
+
+
+def client_for(address: str) -> PolicyClient:
+    """This process's connection to ``address`` (made and health-checked on first use)."""
+    c = _CLIENTS.get(address)
+    if c is None:
+        c = PolicyClient(address)
+        c.wait_ready()
+        _CLIENTS[address] = c
+    return c
+
+
+def close_clients() -> None:
+    """Closes this process's connections."""
+    while _CLIENTS:
+        _CLIENTS.popitem()[1].close()
+
+
+def server_info(address: str) -> PolicyInfo:
+    """The served model's spec, or a clear error when nothing is SERVING at ``address``."""
+    client = PolicyClient(address)
+    try:
+        try:
+            client.wait_ready(timeout=60)
+        except TimeoutError as e:
+            raise RuntimeError(f"no SkillDiffuser policy server is SERVING at {address} ({e}); "
+                               "start one with `skilldiffuser serve --checkpoint DIR`") from e
+        return client.info()
+    finally:
+        client.close()
+
+
+def server_json(info: PolicyInfo, address: str) -> dict:
+    """The server block of results.json."""
+    return dict(address=address, model_id=info.model_id, checkpoint_sha256=info.checkpoint_sha256,
+                server_version=info.raw.server_version, observation_kind=info.observation_kind,
+                observation_shape=list(info.observation_shape), horizon=info.horizon,
+                replan_every=info.replan_every, num_skills=info.num_skills,
+                training_instructions=info.training_instructions)
+
+
+def check_observation(info: PolicyInfo, address: str, suite: str, state_shape: tuple[int, ...],
+                      action_dim: int) -> tuple[str, int]:
+    """(kind, image size) the ``suite``'s environments must produce for this model, or a clear error."""
+    shape = tuple(info.observation_shape)
+    if info.action_dim != action_dim:
+        raise RuntimeError(f"the model at {address} outputs {info.action_dim}-d actions; {suite} takes "
+                           f"{action_dim}-d actions")
+    if info.observation_kind == "state":
+        if shape != tuple(state_shape):
+            raise RuntimeError(f"the model at {address} expects state observations of shape {list(shape)}; "
+                               f"{suite} states have shape {list(state_shape)}")
+        return "state", 64
+    if info.observation_kind == "image":
+        if len(shape) != 3 or shape[2] != 3 or shape[0] != shape[1]:
+            raise RuntimeError(f"the model at {address} expects images of shape {list(shape)}; the {suite} "
+                               "environments render square RGB images [S, S, 3]")
+        return "image", int(shape[0])
+    raise RuntimeError(f"the model at {address} expects {info.observation_kind!r} observations; "
+                       f"{suite} provides 'state' or 'image'")
+
+
+def run_jobs(fn: Callable[[Any], dict], jobs: Sequence, workers: int, desc: str) -> list[dict]:
+    """``fn(job)`` for every job, in ``workers`` spawned processes (or this one for ``workers <= 1``,
+    closing this process's connections afterwards), with a progress bar; results in job order."""
+    records: list[dict | None] = [None] * len(jobs)
+    bar = tqdm(total=len(jobs), desc=desc, unit="ep")
+    done = 0
+
+    def take(i: int, rec: dict) -> None:
+        nonlocal done
+        records[i] = rec
+        done += bool(rec["success"])
+        bar.update(1)
+        bar.set_postfix(success=f"{done}/{bar.n}")
+
+    try:
+        if workers <= 1:
+            try:
+                for i, j in enumerate(jobs):
+                    take(i, fn(j))
+            finally:
+                close_clients()
+        else:
+            with mp.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
+                for i, rec in pool.imap_unordered(_indexed, [(fn, i, j) for i, j in enumerate(jobs)]):
+                    take(i, rec)
+    finally:
+        bar.close()
+    return records  # type: ignore[return-value]
+
+
+def _indexed(arg: tuple[Callable[[Any], dict], int, Any]) -> tuple[int, dict]:
+    fn, i, job = arg
+    return i, fn(job)
+
+
+def summary(records: list[dict]) -> dict:
+    """n, successes, rate, 95% Wilson interval and mean steps of some episodes."""
+    n = len(records)
+    k = sum(1 for r in records if r["success"])
+    lo, hi = wilson_interval(k, n)
+    return dict(n=n, successes=k, rate=k / n if n else 0.0, ci=[lo, hi],
+                mean_steps=float(np.mean([r["steps"] for r in records])) if n else 0.0)
+
+
+def with_seeds(records: list[dict], seeds: Iterable[int]) -> dict:
+    """:func:`summary` plus the rate per evaluation seed."""
+    s = summary(records)
+    s["per_seed"] = {str(seed): summary([r for r in records if r["seed"] == seed])["rate"] for seed in seeds}
+    return s
+
+
+def summarise(records: list[dict], tasks: list[str], seeds: Iterable[int], per_instruction: bool) -> dict:
+    """Per-task, overall and (optionally) per-instruction results from episode records.
+
+    ``overall.rate`` is the mean of the per-task rates (each task weighs the same); its ``ci`` is
+    the Wilson interval of all episodes pooled (``pooled_rate``).
+    """
+    seeds = list(seeds)
+    by_task = {t: with_seeds([r for r in records if r["task"] == t], seeds) for t in tasks}
+    pooled = summary(records)
+    overall = dict(
+        n=pooled["n"], successes=pooled["successes"],
+        rate=float(np.mean([s["rate"] for s in by_task.values()])) if by_task else 0.0,
+        pooled_rate=pooled["rate"], ci=pooled["ci"], mean_steps=pooled["mean_steps"],
+        per_seed={str(seed): float(np.mean([s["per_seed"][str(seed)] for s in by_task.values()]))
+                  for seed in seeds} if by_task else {},
+    )
+    out = dict(tasks=by_task, overall=overall)
+    if per_instruction:
+        out["instructions"] = {
+            t: {ins: with_seeds([r for r in records if r["task"] == t and r["instruction"] == ins], seeds)
+                for ins in dict.fromkeys(r["instruction"] for r in records if r["task"] == t)}
+            for t in tasks
+        }
+    return out
+
+
+def pct(x: float) -> str:
+    """A rate as ``' 42.0%'``."""
+    return f"{100 * x:5.1f}%"
+
+
+def _row(name: str, s: Mapping, width: int) -> str:
+    lo, hi = s["ci"]
+    return (f"{name:{width}s} {s['successes']:>4d}/{s['n']:<4d} {pct(s['rate']):>7s}   "
+            f"[{pct(lo)}, {pct(hi)}] {s['mean_steps']:10.1f}")
+
+
+def format_table(results: Mapping, label: str = "task") -> str:
+    """The per-task table (and per-seed averages, per-instruction rows) as text."""
+    width = max([26, *(len(t) + 1 for t in results["tasks"])])
+    lines = [f"{label:{width}s} {'succ/n':^9s} {'rate':>7s}   {'95% CI':^16s} {'mean steps':>10s}"]
+    lines += [_row(t, s, width) for t, s in results["tasks"].items()]
+    o = results["overall"]
+    lines.append(_row("average", o, width))
+    lines.append("(average: mean of the per-task rates; interval and mean steps from all episodes pooled)")
+    if len(o["per_seed"]) > 1:
+        per_seed = ", ".join(f"seed {k}: {pct(v).strip()}" for k, v in o["per_seed"].items())
+        lines.append(f"per-seed averages: {per_seed}")
+    for t, per in results.get("instructions", {}).items():
+        for ins, s in per.items():
+            lines.append("  " + _row(t, s, width - 2) + f"  {ins!r}")
+    return "\n".join(lines)
+
+
+def write_outputs(results: dict, out: Path, records: list[dict], num_skills: int | None,
+                  charts: Mapping[str, tuple[Mapping, str | None]]) -> None:
+    """Writes ``out/results.json``, one success bar chart per entry of ``charts``
+    (file name → (results-like mapping with ``tasks`` and ``overall``, title or None for the
+    default)) and, when the model has skills, ``out/skills.png``; prints what it wrote."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(results, indent=1))
+    written = [out / "results.json"]
+    try:
+        from .plots import skill_heatmap, success_bar_chart  # noqa: PLC0415 — matplotlib is optional
+
+        for name, (res, title) in charts.items():
+            written.append(success_bar_chart(res, out / name, title=title))
+        if num_skills:
+            written.append(skill_heatmap(records, out / "skills.png", num_skills=num_skills))
+        print("wrote " + ", ".join(str(p) for p in written))
+    except ImportError as e:
+        print(f"wrote {out / 'results.json'} (no plots: {e}; install skilldiffuser-client[plots])",
+              file=sys.stderr)
