@@ -40,6 +40,7 @@ FAUCET_Z = 0.13    # the pads across the faucet handle's height
 PUSH_Z = 0.05      # the fingertips 5 mm above the table, the pads across a mug's height
 FAUCET_HANDLE = 0.19
 HANDLE_CLEARANCE = 0.065  # gripper base radius + handle radius + margin
+DRAWER_MARGIN = 0.03  # a pad's half width + 1.5 cm
 
 
 @dataclass(frozen=True)
@@ -102,7 +103,10 @@ def _faucet(motion: Motion) -> list[Waypoint]:
             q = float(s[FAUCET]) + sign * turn
             d = np.array([math.sin(q), -math.cos(q)])          # the handle's direction
             t = sign * np.array([math.cos(q), math.sin(q)])    # the push direction
-            return np.r_[c + r * d - behind * t, FAUCET_Z]
+            p = c + r * d - behind * t
+            # stay 3 cm short of the drawer's front (its walls reach above the pads' bottom)
+            p[0] = min(p[0], 0.2 + float(s[DRAWER]) - DRAWER_MARGIN)
+            return np.r_[p, FAUCET_Z]
         return where
 
     # beyond the tip and behind the handle, slide in along it, then push along the arc
@@ -127,8 +131,9 @@ def _mug(motion: Motion, state: np.ndarray) -> list[Waypoint]:
               for n, o in MUG_SLICES.items() if n != motion.obj]
     # Candidate pushes: straight, or (sideways pushes) tilted towards +y so that the hand comes
     # from the −y side, away from the faucet; candidate routes: straight to the approach point,
-    # or round the other mug on its +x or −y side. The first pair that keeps clear of the faucet
-    # handle and the other mug wins, else the one with the most room.
+    # or round the other mug on its +x or −y side. The first pair whose hand path keeps clear of
+    # the faucet handle and the other mug, and whose pushed mug does not run into the other one,
+    # wins; else the one with the most room.
     pushes = [np.asarray(push0)]
     if push0[1] == 0.0:
         pushes += [np.array([push0[0] * math.cos(math.radians(d)), math.sin(math.radians(d))])
@@ -136,10 +141,13 @@ def _mug(motion: Motion, state: np.ndarray) -> list[Waypoint]:
     best, best_room = None, -math.inf
     for push in pushes:
         start = mug - reach * push
+        # the pushed mug's own path, as far as it must go along the wanted axis (+1 cm)
+        carry = 0.03 / abs(float(push @ np.asarray(push0))) * push
+        mug_room = _clearance([mug, mug + carry], [(o, o) for o in others]) - 0.065
         for via in [None, *(o + side for o in others for side in ((0.09, 0.0), (0.0, -0.09), (0.07, -0.07)))]:
-            path = [hand, start] if via is None else [hand, np.asarray(via), start]
+            path = [hand, *([] if via is None else [np.asarray(via)]), start, start + carry]
             room = min(_clearance(path, [handle]) - HANDLE_CLEARANCE,
-                       _clearance(path, [(o, o) for o in others]) - 0.075)
+                       _clearance(path, [(o, o) for o in others]) - 0.075, mug_room)
             if room > best_room:
                 best, best_room = (push, via), room
             if room >= 0.0:

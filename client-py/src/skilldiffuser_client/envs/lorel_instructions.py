@@ -3,7 +3,8 @@
 The 77 (SkillDiffuser/LISA ``utils.py LORL_EVAL_INSTRS``; paper-code-facts §G) are, per task of
 :data:`.lorel_tasks.TASKS`, the seen phrasing (the training label), one unseen verb, one unseen
 noun, one unseen verb + noun, and 8–9 human-written phrasings. The human lists keep the public
-code's duplicates ("shut the drawer" three times), so, as in the paper, a duplicate counts again.
+code's duplicates ("shut the drawer", "pull the drawer open" and "push black cup right" twice), so,
+as in the paper, a duplicate counts again.
 
 The 12 compositions (``LORL_COMPOSITION_INSTRS``) are tasks of several motions that must hold at
 the same step. **Three public predicates test the wrong mug axis** (paper-code-facts §J.8): for
