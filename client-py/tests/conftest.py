@@ -7,6 +7,7 @@ The binary is ``$SKILLDIFFUSER_BIN`` or ``<repo>/target/release/skilldiffuser`` 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import pathlib
@@ -91,35 +92,29 @@ def tiny_config(tmp_path_factory) -> pathlib.Path:
     return path
 
 
-@pytest.fixture(scope="session")
-def served(binary, tiny_config, tmp_path_factory):
-    """Collects 3 expert episodes of 2 MT10 tasks, trains the tiny model, serves it."""
-    from skilldiffuser_client.collect import CollectConfig, collect_mt10
-
-    tmp = tmp_path_factory.mktemp("served")
-    counts = collect_mt10(CollectConfig(out=tmp / "data", episodes_per_task=3, tasks=TASKS, workers=2))
-    assert all(c["success"] > 0 for c in counts.values()), counts
-    run([binary, "train", "--data", tmp / "data", "--out", tmp / "model", "--config", tiny_config, "--quiet"])
-
+@contextlib.contextmanager
+def serving(binary: pathlib.Path, checkpoint: pathlib.Path, workdir: pathlib.Path):
+    """``skilldiffuser serve`` on a free loopback port until SERVING; yields (address, process) and
+    stops it with SIGTERM, failing the test unless it exits 0. The log is ``workdir/serve.log``."""
     address = f"127.0.0.1:{free_port()}"
-    log = (tmp / "serve.log").open("w")
-    proc = subprocess.Popen([str(binary), "serve", "--checkpoint", str(tmp / "model"), "--addr", address,
+    log_path = workdir / "serve.log"
+    log = log_path.open("w")
+    proc = subprocess.Popen([str(binary), "serve", "--checkpoint", str(checkpoint), "--addr", address,
                              "--metrics-addr", "off"], stdout=log, stderr=subprocess.STDOUT)
     try:
         client = PolicyClient(address)
         deadline = time.monotonic() + 120
         while True:
             if proc.poll() is not None:
-                log_text = (tmp / "serve.log").read_text()
-                pytest.fail(f"skilldiffuser serve exited {proc.returncode}:\n{log_text}")
+                pytest.fail(f"skilldiffuser serve exited {proc.returncode}:\n{log_path.read_text()}")
             try:
                 client.wait_ready(timeout=1)
                 break
             except TimeoutError:
                 if time.monotonic() > deadline:
-                    pytest.fail(f"server not SERVING after 120 s:\n{(tmp / 'serve.log').read_text()}")
+                    pytest.fail(f"server not SERVING after 120 s:\n{log_path.read_text()}")
         client.close()
-        yield Served(address, TASKS, tmp / "model", tmp / "data", binary, proc)
+        yield address, proc
     finally:
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
@@ -132,7 +127,26 @@ def served(binary, tiny_config, tmp_path_factory):
         else:
             rc = proc.returncode
         log.close()
-    assert rc == 0, f"skilldiffuser serve exited {rc} on SIGTERM:\n{(tmp / 'serve.log').read_text()}"
+    assert rc == 0, f"skilldiffuser serve exited {rc} on SIGTERM:\n{log_path.read_text()}"
+
+
+@pytest.fixture(scope="session")
+def serve():
+    """:func:`serving`, for the tests."""
+    return serving
+
+
+@pytest.fixture(scope="session")
+def served(binary, tiny_config, tmp_path_factory):
+    """Collects 3 expert episodes of 2 MT10 tasks, trains the tiny model, serves it."""
+    from skilldiffuser_client.collect import CollectConfig, collect_mt10
+
+    tmp = tmp_path_factory.mktemp("served")
+    counts = collect_mt10(CollectConfig(out=tmp / "data", episodes_per_task=3, tasks=TASKS, workers=2))
+    assert all(c["success"] > 0 for c in counts.values()), counts
+    run([binary, "train", "--data", tmp / "data", "--out", tmp / "model", "--config", tiny_config, "--quiet"])
+    with serving(binary, tmp / "model", tmp) as (address, proc):
+        yield Served(address, TASKS, tmp / "model", tmp / "data", binary, proc)
 
 
 @pytest.fixture

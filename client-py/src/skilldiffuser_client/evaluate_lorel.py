@@ -150,6 +150,13 @@ def _env(kind: str, size: int) -> LorelEnv:
     return env
 
 
+def _close_envs() -> None:
+    # An environment is cheap to rebuild (~0.2 s); closing frees its EGL context before exit
+    # (a renderer left to the interpreter's shutdown prints an EGLError).
+    while _ENVS:
+        _ENVS.popitem()[1].close()
+
+
 def _run_job(arg: tuple[LorelEvalConfig, _Job]) -> dict:
     cfg, job = arg
     motions = task_motions(cfg.suite)[job.task]
@@ -231,7 +238,10 @@ def evaluate_lorel(cfg: LorelEvalConfig) -> dict:
 
     jobs = [_Job(s, task, k, n, ins, cat, r, kind, size)
             for s in cfg.seeds for n, (task, k, ins, cat) in enumerate(entries) for r in range(cfg.repeats)]
-    records = run_jobs(_run_job, [(cfg, j) for j in jobs], cfg.workers, f"eval {cfg.suite} ({name})")
+    try:
+        records = run_jobs(_run_job, [(cfg, j) for j in jobs], cfg.workers, f"eval {cfg.suite} ({name})")
+    finally:
+        _close_envs()
     tasks = list(dict.fromkeys(t for t, _, _, _ in entries))
 
     from .plots import skill_word_matrix  # noqa: PLC0415 — plots imports matplotlib lazily
