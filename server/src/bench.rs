@@ -165,7 +165,7 @@ fn bench_config(name: &str, args: &BenchArgs, probes: &Probes) -> anyhow::Result
     });
     let mut samplers = Vec::new();
     if unet_params <= args.ddpm_max_params {
-        samplers.push(Sampler::Ddpm);
+        samplers.push(Sampler::Ddpm { steps: None });
     }
     samplers.extend(args.ddim_steps.iter().map(|&k| Sampler::Ddim { steps: k }));
     let guided = cfg.diffusion.guidance_weight != 1.0;
@@ -175,10 +175,7 @@ fn bench_config(name: &str, args: &BenchArgs, probes: &Probes) -> anyhow::Result
         model.freeze_unet(precision)?;
         let (macs, bytes) = model.unet.cost_per_sample(cfg.horizon);
         for &sampler in &samplers {
-            let steps = match sampler {
-                Sampler::Ddpm => cfg.diffusion.schedule.timesteps,
-                Sampler::Ddim { steps } => steps,
-            };
+            let steps = sampler.steps(cfg.diffusion.schedule.timesteps);
             for &b in &args.batches {
                 let inputs = || -> Vec<StepInput> {
                     (0..b)
@@ -207,7 +204,7 @@ fn bench_config(name: &str, args: &BenchArgs, probes: &Probes) -> anyhow::Result
                     unet_params,
                     weights: precision,
                     sampler: match sampler {
-                        Sampler::Ddpm => format!("DDPM-{steps}"),
+                        Sampler::Ddpm { .. } => format!("DDPM-{steps}"),
                         Sampler::Ddim { .. } => format!("DDIM-{steps}"),
                     },
                     batch: b,

@@ -87,6 +87,10 @@ struct ServeArgs {
     /// step; see docs/speed.md for its cost in plan error and success).
     #[arg(long, env = "SKILLDIFFUSER_WEIGHTS", value_enum, default_value_t = WeightPrecision::F32)]
     weights: WeightPrecision,
+    /// Default sampler instead of the checkpoint's: `ddpm` or `ddim:K` (requests may still
+    /// choose their own).
+    #[arg(long, env = "SKILLDIFFUSER_SAMPLER")]
+    sampler: Option<skilldiffuser::policy::Sampler>,
     /// Seconds in-flight requests and open streams get after SIGTERM/ctrl-c.
     #[arg(
         long,
@@ -233,6 +237,7 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
     cfg.max_message_bytes = a.max_message_bytes;
     cfg.warmup_runs = a.warmup_runs;
     cfg.weights = a.weights;
+    cfg.sampler = a.sampler;
     cfg.shutdown_grace = std::time::Duration::from_secs_f64(a.shutdown_grace_secs);
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)

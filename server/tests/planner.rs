@@ -78,7 +78,7 @@ fn the_frozen_planner_plans_what_the_trained_network_plans() {
     // What the server runs (packed weights, fused ops) against the network training built.
     let model = checkpoint::load(&trained().1).unwrap().model;
     let seeds: Vec<u64> = (0..8).collect();
-    for sampler in [Sampler::Ddpm, Sampler::Ddim { steps: 5 }] {
+    for sampler in [Sampler::Ddpm { steps: None }, Sampler::Ddim { steps: 5 }] {
         let want = first_steps(&model, sampler, common::LEFT, &seeds);
         for (precision, tol) in [(WeightPrecision::F32, 1e-3), (WeightPrecision::Bf16, 0.1)] {
             let mut frozen = checkpoint::load(&trained().1).unwrap().model;
@@ -102,7 +102,7 @@ fn a_batch_equals_its_episodes_run_one_by_one() {
     let model = checkpoint::load(&trained().1).unwrap().model;
     let emb_l = common::encoder().encode(common::LEFT).unwrap();
     let emb_r = common::encoder().encode(common::RIGHT).unwrap();
-    for sampler in [Sampler::Ddpm, Sampler::Ddim { steps: 5 }] {
+    for sampler in [Sampler::Ddpm { steps: None }, Sampler::Ddim { steps: 5 }] {
         let mk = |i: u64| StepInput {
             episode: EpisodeState::new(100 + i),
             observation: Observation::State(vec![0.01 * i as f32, -0.02]),

@@ -17,8 +17,13 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum Sampler {
-    /// Ancestral DDPM over all T steps, as in the paper.
-    Ddpm,
+    /// Ancestral DDPM: over all T steps (`steps: None`, the paper), or respaced onto `steps`
+    /// evenly spaced steps (the posterior between visited steps, as in improved DDPM).
+    Ddpm {
+        /// Number of denoising steps; `None` = every step of the schedule.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        steps: Option<usize>,
+    },
     /// Deterministic DDIM (η = 0) over `steps` evenly spaced steps.
     Ddim {
         /// Number of denoising steps.
@@ -26,11 +31,35 @@ pub enum Sampler {
     },
 }
 
+impl std::str::FromStr for Sampler {
+    type Err = String;
+
+    /// `ddpm` (every step), `ddpm:K` (respaced) or `ddim:K`.
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        let count = |k: &str| match k.parse::<usize>() {
+            Ok(steps) if steps > 0 => Ok(steps),
+            _ => Err(format!(
+                "the step count must be a positive integer, got {k:?}"
+            )),
+        };
+        match s.split_once(':') {
+            None if s == "ddpm" => Ok(Self::Ddpm { steps: None }),
+            Some(("ddpm", k)) => Ok(Self::Ddpm {
+                steps: Some(count(k)?),
+            }),
+            Some(("ddim", k)) => Ok(Self::Ddim { steps: count(k)? }),
+            _ => Err(format!(
+                "sampler must be `ddpm`, `ddpm:K` or `ddim:K`, got {s:?}"
+            )),
+        }
+    }
+}
+
 impl Sampler {
     /// Denoising steps this sampler runs on a schedule of `t` steps.
     pub fn steps(&self, t: usize) -> usize {
         match self {
-            Self::Ddpm => t,
+            Self::Ddpm { steps } => steps.unwrap_or(t).clamp(1, t),
             Self::Ddim { steps } => (*steps).clamp(1, t),
         }
     }
@@ -74,7 +103,7 @@ impl Default for DiffusionConfig {
             guidance_weight: 1.2,
             clip_denoised: true,
             noise_temperature: 0.5,
-            sampler: Sampler::Ddpm,
+            sampler: Sampler::Ddpm { steps: None },
             prediction: Prediction::Epsilon,
         }
     }
@@ -232,14 +261,15 @@ pub fn sample(
         }
     };
     match sampler {
-        Sampler::Ddpm => {
-            for i in (0..schedule.len()).rev() {
+        Sampler::Ddpm { .. } => {
+            let idx = schedule.ddim_indices(sampler.steps(schedule.len()));
+            for (j, &i) in idx.iter().enumerate() {
                 let x0 = clip(denoised(unet, cfg, schedule, &x, i, cond)?)?;
-                let mean = ((x0 * schedule.posterior_mean_coef1[i])?
-                    + (&x * schedule.posterior_mean_coef2[i])?)?;
-                x = if i > 0 {
-                    let std = (0.5 * schedule.posterior_log_variance[i]).exp();
-                    (mean + noise(rngs, horizon, d, temp * std)?)?
+                let prev = idx.get(j + 1).copied();
+                let (c1, c2, log_var) = schedule.posterior(i, prev);
+                let mean = ((x0 * c1)? + (&x * c2)?)?;
+                x = if prev.is_some() {
+                    (mean + noise(rngs, horizon, d, temp * (0.5 * log_var).exp())?)?
                 } else {
                     mean
                 };
@@ -310,7 +340,11 @@ mod tests {
     ) -> Result<()> {
         let cond = Tensor::ones((2, 4), DType::F32, &Device::Cpu)?;
         let cur = Tensor::new(&[[0.1f32, 0.2, 0.3], [-0.5, 0.0, 0.5]], &Device::Cpu)?;
-        for sampler in [Sampler::Ddpm, Sampler::Ddim { steps: 5 }] {
+        for sampler in [
+            Sampler::Ddpm { steps: None },
+            Sampler::Ddpm { steps: Some(4) },
+            Sampler::Ddim { steps: 5 },
+        ] {
             let run = |seed: u64| -> Result<Vec<Vec<Vec<f32>>>> {
                 let (mut a, mut b) = (Rng::new(seed), Rng::new(seed + 1));
                 sample(

@@ -102,6 +102,28 @@ impl Schedule {
         self.betas.is_empty()
     }
 
+    /// `q(x_prev | x_i, x̂₀)` from step `i` to step `prev` (`None`: to the data, ᾱ = 1):
+    /// `(coef of x̂₀, coef of x_i, log variance)`. With `prev = i − 1` these are the
+    /// precomputed posterior coefficients; with a larger gap, the respaced step's
+    /// (β' = 1 − ᾱᵢ/ᾱ_prev).
+    pub fn posterior(&self, i: usize, prev: Option<usize>) -> (f64, f64, f64) {
+        if prev == i.checked_sub(1) {
+            return (
+                self.posterior_mean_coef1[i],
+                self.posterior_mean_coef2[i],
+                self.posterior_log_variance[i],
+            );
+        }
+        let ab = self.alphas_cumprod[i];
+        let abp = prev.map_or(1.0, |p| self.alphas_cumprod[p]);
+        let b = 1.0 - ab / abp;
+        (
+            b * abp.sqrt() / (1.0 - ab),
+            (1.0 - abp) * (1.0 - b).sqrt() / (1.0 - ab),
+            (b * (1.0 - abp) / (1.0 - ab)).max(1e-20).ln(),
+        )
+    }
+
     /// The `k` step indices DDIM visits, from noisiest to cleanest (evenly spaced, ending at 0).
     pub fn ddim_indices(&self, k: usize) -> Vec<usize> {
         let n = self.len();
@@ -146,5 +168,25 @@ mod tests {
         assert!(s.posterior_mean_coef2[0].abs() < 1e-12);
         assert_eq!(s.ddim_indices(4), vec![150, 100, 50, 0]);
         assert_eq!(s.ddim_indices(1000).len(), 200);
+    }
+
+    #[test]
+    fn a_respaced_posterior_is_the_posterior_of_the_merged_steps() {
+        let s = Schedule::new(&ScheduleConfig::default());
+        // Adjacent steps: the precomputed coefficients; the formula agrees with them.
+        for i in 1..200 {
+            let ab = s.alphas_cumprod[i];
+            let abp = s.alphas_cumprod[i - 1];
+            let b = 1.0 - ab / abp;
+            assert!((b - s.betas[i]).abs() < 1e-9, "β at {i}");
+            assert_eq!(s.posterior(i, Some(i - 1)).0, s.posterior_mean_coef1[i]);
+        }
+        // A gap: the mean of x̂₀ = x_t = 1 has the variance-preserving form, and the variance
+        // lies between the one-step posterior's and the gap's forward variance.
+        let (c1, c2, lv) = s.posterior(150, Some(100));
+        let (ab, abp) = (s.alphas_cumprod[150], s.alphas_cumprod[100]);
+        assert!((c1 - (1.0 - ab / abp) * abp.sqrt() / (1.0 - ab)).abs() < 1e-12);
+        assert!(c2 > 0.0 && lv.exp() > s.posterior_log_variance[150].exp());
+        assert!(lv.exp() < 1.0 - ab / abp);
     }
 }

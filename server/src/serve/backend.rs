@@ -82,6 +82,8 @@ pub struct BackendConfig {
     pub warmup_runs: usize,
     /// Precision of the planning U-Net's packed weights.
     pub weights: WeightPrecision,
+    /// Default sampler instead of the checkpoint's.
+    pub sampler: Option<crate::policy::Sampler>,
 }
 
 impl Backend {
@@ -140,6 +142,10 @@ impl Backend {
 fn load(cfg: &BackendConfig) -> anyhow::Result<(LoadedModel, LanguageEncoder, ModelInfo)> {
     let mut loaded = checkpoint::load(&cfg.checkpoint)?;
     loaded.model.freeze_unet(cfg.weights)?;
+    if let Some(sampler) = cfg.sampler {
+        loaded.model.cfg.diffusion.sampler = sampler;
+        loaded.config.model.diffusion.sampler = sampler;
+    }
     let max_tokens = loaded.model.cfg.language.max_tokens;
     let encoder = LanguageEncoder::load(&cfg.language_encoder, max_tokens)?;
     let want = &loaded.config.language_encoder;

@@ -39,7 +39,18 @@ pub fn instruction(text: &str, limits: &RequestLimits, field: &str) -> Result<St
 pub fn sampler(s: Option<&pb::Sampler>, max_steps: usize) -> Result<Option<Sampler>, ServeError> {
     Ok(match s.and_then(|s| s.kind.as_ref()) {
         None => None,
-        Some(pb::sampler::Kind::Ddpm(_)) => Some(Sampler::Ddpm),
+        Some(pb::sampler::Kind::Ddpm(d)) => {
+            let steps = d.steps as usize;
+            if steps > max_steps {
+                return Err(ServeError::invalid(
+                    "sampler.ddpm.steps",
+                    format!("must be in 0..={max_steps} (0: every step), got {steps}"),
+                ));
+            }
+            Some(Sampler::Ddpm {
+                steps: (steps > 0).then_some(steps),
+            })
+        }
         Some(pb::sampler::Kind::Ddim(d)) => {
             let steps = d.steps as usize;
             if steps == 0 || steps > max_steps {
@@ -207,7 +218,9 @@ pub fn plan_response(
 pub fn sampler_to_pb(s: Sampler) -> pb::Sampler {
     pb::Sampler {
         kind: Some(match s {
-            Sampler::Ddpm => pb::sampler::Kind::Ddpm(pb::sampler::Ddpm {}),
+            Sampler::Ddpm { steps } => pb::sampler::Kind::Ddpm(pb::sampler::Ddpm {
+                steps: steps.unwrap_or(0) as u32,
+            }),
             Sampler::Ddim { steps } => pb::sampler::Kind::Ddim(pb::sampler::Ddim {
                 steps: steps as u32,
             }),

@@ -48,6 +48,8 @@ pub struct ServeConfig {
     pub warmup_runs: usize,
     /// Precision of the planning U-Net's packed weights.
     pub weights: WeightPrecision,
+    /// Default sampler instead of the checkpoint's.
+    pub sampler: Option<crate::policy::Sampler>,
     /// After a shutdown signal, how long in-flight requests and open streams may take.
     pub shutdown_grace: Duration,
 }
@@ -67,6 +69,7 @@ impl ServeConfig {
             max_message_bytes: 8 << 20,
             warmup_runs: 1,
             weights: WeightPrecision::F32,
+            sampler: None,
             shutdown_grace: Duration::from_secs(10),
         }
     }
@@ -93,6 +96,7 @@ pub async fn serve(
         language_encoder: cfg.language_encoder.clone(),
         warmup_runs: cfg.warmup_runs,
         weights: cfg.weights,
+        sampler: cfg.sampler,
     });
     let batcher = batcher::Batcher::spawn(backend.clone(), cfg.max_batch_size, cfg.max_batch_wait);
     let evicted = metrics.evicted_episodes.clone();

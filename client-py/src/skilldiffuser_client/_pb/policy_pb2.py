@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1dskilldiffuser/v1/policy.proto\x12\x10skilldiffuser.v1\"\x16\n\x14GetPolicyInfoRequest\"\x1d\n\x0bStateVector\x12\x0e\n\x06values\x18\x01 \x03(\x02\"\x99\x01\n\x05Image\x12\x0c\n\x04\x64\x61ta\x18\x01 \x01(\x0c\x12\r\n\x05width\x18\x02 \x01(\r\x12\x0e\n\x06height\x18\x03 \x01(\r\x12\x32\n\x08\x65ncoding\x18\x04 \x01(\x0e\x32 .skilldiffuser.v1.Image.Encoding\"/\n\x08\x45ncoding\x12\x11\n\rENCODING_RGB8\x10\x00\x12\x10\n\x0c\x45NCODING_PNG\x10\x01\"o\n\x0bObservation\x12.\n\x05state\x18\x01 \x01(\x0b\x32\x1d.skilldiffuser.v1.StateVectorH\x00\x12(\n\x05image\x18\x02 \x01(\x0b\x32\x17.skilldiffuser.v1.ImageH\x00\x42\x06\n\x04kind\"\x90\x01\n\x07Sampler\x12.\n\x04\x64\x64pm\x18\x01 \x01(\x0b\x32\x1e.skilldiffuser.v1.Sampler.DdpmH\x00\x12.\n\x04\x64\x64im\x18\x02 \x01(\x0b\x32\x1e.skilldiffuser.v1.Sampler.DdimH\x00\x1a\x06\n\x04\x44\x64pm\x1a\x15\n\x04\x44\x64im\x12\r\n\x05steps\x18\x01 \x01(\rB\x06\n\x04kind\"Z\n\x13StartEpisodeRequest\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\x13\n\x0binstruction\x18\x02 \x01(\t\x12\x11\n\x04seed\x18\x03 \x01(\x04H\x00\x88\x01\x01\x42\x07\n\x05_seed\"8\n\x14StartEpisodeResponse\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\x0c\n\x04seed\x18\x02 \x01(\x04\"\'\n\x11\x45ndEpisodeRequest\x12\x12\n\nepisode_id\x18\x01 \x01(\t\"#\n\x12\x45ndEpisodeResponse\x12\r\n\x05steps\x18\x01 \x01(\x04\"\xc8\x01\n\x0bPlanRequest\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\x13\n\x0binstruction\x18\x02 \x01(\t\x12\x32\n\x0bobservation\x18\x03 \x01(\x0b\x32\x1d.skilldiffuser.v1.Observation\x12\x11\n\x04seed\x18\x04 \x01(\x04H\x00\x88\x01\x01\x12*\n\x07sampler\x18\x05 \x01(\x0b\x32\x19.skilldiffuser.v1.Sampler\x12\x14\n\x0c\x66orce_replan\x18\x06 \x01(\x08\x42\x07\n\x05_seed\")\n\x05Skill\x12\r\n\x05index\x18\x01 \x01(\r\x12\x11\n\treplanned\x18\x02 \x01(\x08\"%\n\x06Tensor\x12\r\n\x05shape\x18\x01 \x03(\r\x12\x0c\n\x04\x64\x61ta\x18\x02 \x03(\x02\"\x8d\x01\n\x06Timing\x12\x10\n\x08queue_ns\x18\x01 \x01(\x04\x12\x11\n\tencode_ns\x18\x02 \x01(\x04\x12\x10\n\x08skill_ns\x18\x03 \x01(\x04\x12\x12\n\ndenoise_ns\x18\x04 \x01(\x04\x12\x12\n\ninverse_ns\x18\x05 \x01(\x04\x12\x10\n\x08total_ns\x18\x06 \x01(\x04\x12\x12\n\nbatch_size\x18\x07 \x01(\r\"\x80\x02\n\x0cPlanResponse\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\x0e\n\x06\x61\x63tion\x18\x02 \x03(\x02\x12&\n\x05skill\x18\x03 \x01(\x0b\x32\x17.skilldiffuser.v1.Skill\x12\x31\n\x0fplanned_latents\x18\x04 \x01(\x0b\x32\x18.skilldiffuser.v1.Tensor\x12\x0c\n\x04step\x18\x05 \x01(\x04\x12\x10\n\x08model_id\x18\x06 \x01(\t\x12\x19\n\x11\x63heckpoint_sha256\x18\x07 \x01(\t\x12\x0c\n\x04seed\x18\x08 \x01(\x04\x12(\n\x06timing\x18\t \x01(\x0b\x32\x18.skilldiffuser.v1.Timing\"=\n\x0fObservationSpec\x12\x0c\n\x04kind\x18\x01 \x01(\t\x12\r\n\x05shape\x18\x02 \x03(\r\x12\r\n\x05\x64type\x18\x03 \x01(\t\"4\n\nActionSpec\x12\x0b\n\x03\x64im\x18\x01 \x01(\r\x12\x0b\n\x03low\x18\x02 \x03(\x02\x12\x0c\n\x04high\x18\x03 \x03(\x02\"\xc4\x01\n\x06Limits\x12\x14\n\x0cmax_episodes\x18\x01 \x01(\r\x12\x1b\n\x13\x65pisode_idle_ttl_ms\x18\x02 \x01(\x04\x12\x1d\n\x15max_instruction_bytes\x18\x03 \x01(\r\x12\x1e\n\x16max_instruction_tokens\x18\x04 \x01(\r\x12\x16\n\x0emax_batch_size\x18\x05 \x01(\r\x12\x19\n\x11max_message_bytes\x18\x06 \x01(\x04\x12\x15\n\rmax_in_flight\x18\x07 \x01(\r\"\xbb\x03\n\nPolicyInfo\x12\x10\n\x08model_id\x18\x01 \x01(\t\x12\x19\n\x11\x63heckpoint_sha256\x18\x02 \x01(\t\x12\x16\n\x0eserver_version\x18\x03 \x01(\t\x12\x36\n\x0bobservation\x18\x04 \x01(\x0b\x32!.skilldiffuser.v1.ObservationSpec\x12,\n\x06\x61\x63tion\x18\x05 \x01(\x0b\x32\x1c.skilldiffuser.v1.ActionSpec\x12\x0f\n\x07horizon\x18\x06 \x01(\r\x12\x14\n\x0creplan_every\x18\x07 \x01(\r\x12\x12\n\nnum_skills\x18\x08 \x01(\r\x12\x17\n\x0f\x64iffusion_steps\x18\t \x01(\r\x12\x32\n\x0f\x64\x65\x66\x61ult_sampler\x18\n \x01(\x0b\x32\x19.skilldiffuser.v1.Sampler\x12\x17\n\x0fguidance_weight\x18\x0b \x01(\x02\x12\x18\n\x10language_encoder\x18\x0c \x01(\t\x12\x1d\n\x15training_instructions\x18\r \x03(\t\x12(\n\x06limits\x18\x0e \x01(\x0b\x32\x18.skilldiffuser.v1.Limits2\xaf\x03\n\x06Policy\x12U\n\rGetPolicyInfo\x12&.skilldiffuser.v1.GetPolicyInfoRequest\x1a\x1c.skilldiffuser.v1.PolicyInfo\x12]\n\x0cStartEpisode\x12%.skilldiffuser.v1.StartEpisodeRequest\x1a&.skilldiffuser.v1.StartEpisodeResponse\x12W\n\nEndEpisode\x12#.skilldiffuser.v1.EndEpisodeRequest\x1a$.skilldiffuser.v1.EndEpisodeResponse\x12\x45\n\x04Plan\x12\x1d.skilldiffuser.v1.PlanRequest\x1a\x1e.skilldiffuser.v1.PlanResponse\x12O\n\nPlanStream\x12\x1d.skilldiffuser.v1.PlanRequest\x1a\x1e.skilldiffuser.v1.PlanResponse(\x01\x30\x01\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1dskilldiffuser/v1/policy.proto\x12\x10skilldiffuser.v1\"\x16\n\x14GetPolicyInfoRequest\"\x1d\n\x0bStateVector\x12\x0e\n\x06values\x18\x01 \x03(\x02\"\x99\x01\n\x05Image\x12\x0c\n\x04\x64\x61ta\x18\x01 \x01(\x0c\x12\r\n\x05width\x18\x02 \x01(\r\x12\x0e\n\x06height\x18\x03 \x01(\r\x12\x32\n\x08\x65ncoding\x18\x04 \x01(\x0e\x32 .skilldiffuser.v1.Image.Encoding\"/\n\x08\x45ncoding\x12\x11\n\rENCODING_RGB8\x10\x00\x12\x10\n\x0c\x45NCODING_PNG\x10\x01\"o\n\x0bObservation\x12.\n\x05state\x18\x01 \x01(\x0b\x32\x1d.skilldiffuser.v1.StateVectorH\x00\x12(\n\x05image\x18\x02 \x01(\x0b\x32\x17.skilldiffuser.v1.ImageH\x00\x42\x06\n\x04kind\"\x9f\x01\n\x07Sampler\x12.\n\x04\x64\x64pm\x18\x01 \x01(\x0b\x32\x1e.skilldiffuser.v1.Sampler.DdpmH\x00\x12.\n\x04\x64\x64im\x18\x02 \x01(\x0b\x32\x1e.skilldiffuser.v1.Sampler.DdimH\x00\x1a\x15\n\x04\x44\x64pm\x12\r\n\x05steps\x18\x01 \x01(\r\x1a\x15\n\x04\x44\x64im\x12\r\n\x05steps\x18\x01 \x01(\rB\x06\n\x04kind\"Z\n\x13StartEpisodeRequest\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\x13\n\x0binstruction\x18\x02 \x01(\t\x12\x11\n\x04seed\x18\x03 \x01(\x04H\x00\x88\x01\x01\x42\x07\n\x05_seed\"8\n\x14StartEpisodeResponse\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\x0c\n\x04seed\x18\x02 \x01(\x04\"\'\n\x11\x45ndEpisodeRequest\x12\x12\n\nepisode_id\x18\x01 \x01(\t\"#\n\x12\x45ndEpisodeResponse\x12\r\n\x05steps\x18\x01 \x01(\x04\"\xc8\x01\n\x0bPlanRequest\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\x13\n\x0binstruction\x18\x02 \x01(\t\x12\x32\n\x0bobservation\x18\x03 \x01(\x0b\x32\x1d.skilldiffuser.v1.Observation\x12\x11\n\x04seed\x18\x04 \x01(\x04H\x00\x88\x01\x01\x12*\n\x07sampler\x18\x05 \x01(\x0b\x32\x19.skilldiffuser.v1.Sampler\x12\x14\n\x0c\x66orce_replan\x18\x06 \x01(\x08\x42\x07\n\x05_seed\")\n\x05Skill\x12\r\n\x05index\x18\x01 \x01(\r\x12\x11\n\treplanned\x18\x02 \x01(\x08\"%\n\x06Tensor\x12\r\n\x05shape\x18\x01 \x03(\r\x12\x0c\n\x04\x64\x61ta\x18\x02 \x03(\x02\"\x8d\x01\n\x06Timing\x12\x10\n\x08queue_ns\x18\x01 \x01(\x04\x12\x11\n\tencode_ns\x18\x02 \x01(\x04\x12\x10\n\x08skill_ns\x18\x03 \x01(\x04\x12\x12\n\ndenoise_ns\x18\x04 \x01(\x04\x12\x12\n\ninverse_ns\x18\x05 \x01(\x04\x12\x10\n\x08total_ns\x18\x06 \x01(\x04\x12\x12\n\nbatch_size\x18\x07 \x01(\r\"\x80\x02\n\x0cPlanResponse\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\x0e\n\x06\x61\x63tion\x18\x02 \x03(\x02\x12&\n\x05skill\x18\x03 \x01(\x0b\x32\x17.skilldiffuser.v1.Skill\x12\x31\n\x0fplanned_latents\x18\x04 \x01(\x0b\x32\x18.skilldiffuser.v1.Tensor\x12\x0c\n\x04step\x18\x05 \x01(\x04\x12\x10\n\x08model_id\x18\x06 \x01(\t\x12\x19\n\x11\x63heckpoint_sha256\x18\x07 \x01(\t\x12\x0c\n\x04seed\x18\x08 \x01(\x04\x12(\n\x06timing\x18\t \x01(\x0b\x32\x18.skilldiffuser.v1.Timing\"=\n\x0fObservationSpec\x12\x0c\n\x04kind\x18\x01 \x01(\t\x12\r\n\x05shape\x18\x02 \x03(\r\x12\r\n\x05\x64type\x18\x03 \x01(\t\"4\n\nActionSpec\x12\x0b\n\x03\x64im\x18\x01 \x01(\r\x12\x0b\n\x03low\x18\x02 \x03(\x02\x12\x0c\n\x04high\x18\x03 \x03(\x02\"\xc4\x01\n\x06Limits\x12\x14\n\x0cmax_episodes\x18\x01 \x01(\r\x12\x1b\n\x13\x65pisode_idle_ttl_ms\x18\x02 \x01(\x04\x12\x1d\n\x15max_instruction_bytes\x18\x03 \x01(\r\x12\x1e\n\x16max_instruction_tokens\x18\x04 \x01(\r\x12\x16\n\x0emax_batch_size\x18\x05 \x01(\r\x12\x19\n\x11max_message_bytes\x18\x06 \x01(\x04\x12\x15\n\rmax_in_flight\x18\x07 \x01(\r\"\xbb\x03\n\nPolicyInfo\x12\x10\n\x08model_id\x18\x01 \x01(\t\x12\x19\n\x11\x63heckpoint_sha256\x18\x02 \x01(\t\x12\x16\n\x0eserver_version\x18\x03 \x01(\t\x12\x36\n\x0bobservation\x18\x04 \x01(\x0b\x32!.skilldiffuser.v1.ObservationSpec\x12,\n\x06\x61\x63tion\x18\x05 \x01(\x0b\x32\x1c.skilldiffuser.v1.ActionSpec\x12\x0f\n\x07horizon\x18\x06 \x01(\r\x12\x14\n\x0creplan_every\x18\x07 \x01(\r\x12\x12\n\nnum_skills\x18\x08 \x01(\r\x12\x17\n\x0f\x64iffusion_steps\x18\t \x01(\r\x12\x32\n\x0f\x64\x65\x66\x61ult_sampler\x18\n \x01(\x0b\x32\x19.skilldiffuser.v1.Sampler\x12\x17\n\x0fguidance_weight\x18\x0b \x01(\x02\x12\x18\n\x10language_encoder\x18\x0c \x01(\t\x12\x1d\n\x15training_instructions\x18\r \x03(\t\x12(\n\x06limits\x18\x0e \x01(\x0b\x32\x18.skilldiffuser.v1.Limits2\xaf\x03\n\x06Policy\x12U\n\rGetPolicyInfo\x12&.skilldiffuser.v1.GetPolicyInfoRequest\x1a\x1c.skilldiffuser.v1.PolicyInfo\x12]\n\x0cStartEpisode\x12%.skilldiffuser.v1.StartEpisodeRequest\x1a&.skilldiffuser.v1.StartEpisodeResponse\x12W\n\nEndEpisode\x12#.skilldiffuser.v1.EndEpisodeRequest\x1a$.skilldiffuser.v1.EndEpisodeResponse\x12\x45\n\x04Plan\x12\x1d.skilldiffuser.v1.PlanRequest\x1a\x1e.skilldiffuser.v1.PlanResponse\x12O\n\nPlanStream\x12\x1d.skilldiffuser.v1.PlanRequest\x1a\x1e.skilldiffuser.v1.PlanResponse(\x01\x30\x01\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -42,37 +42,37 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_OBSERVATION']._serialized_start=262
   _globals['_OBSERVATION']._serialized_end=373
   _globals['_SAMPLER']._serialized_start=376
-  _globals['_SAMPLER']._serialized_end=520
+  _globals['_SAMPLER']._serialized_end=535
   _globals['_SAMPLER_DDPM']._serialized_start=483
-  _globals['_SAMPLER_DDPM']._serialized_end=489
-  _globals['_SAMPLER_DDIM']._serialized_start=491
-  _globals['_SAMPLER_DDIM']._serialized_end=512
-  _globals['_STARTEPISODEREQUEST']._serialized_start=522
-  _globals['_STARTEPISODEREQUEST']._serialized_end=612
-  _globals['_STARTEPISODERESPONSE']._serialized_start=614
-  _globals['_STARTEPISODERESPONSE']._serialized_end=670
-  _globals['_ENDEPISODEREQUEST']._serialized_start=672
-  _globals['_ENDEPISODEREQUEST']._serialized_end=711
-  _globals['_ENDEPISODERESPONSE']._serialized_start=713
-  _globals['_ENDEPISODERESPONSE']._serialized_end=748
-  _globals['_PLANREQUEST']._serialized_start=751
-  _globals['_PLANREQUEST']._serialized_end=951
-  _globals['_SKILL']._serialized_start=953
-  _globals['_SKILL']._serialized_end=994
-  _globals['_TENSOR']._serialized_start=996
-  _globals['_TENSOR']._serialized_end=1033
-  _globals['_TIMING']._serialized_start=1036
-  _globals['_TIMING']._serialized_end=1177
-  _globals['_PLANRESPONSE']._serialized_start=1180
-  _globals['_PLANRESPONSE']._serialized_end=1436
-  _globals['_OBSERVATIONSPEC']._serialized_start=1438
-  _globals['_OBSERVATIONSPEC']._serialized_end=1499
-  _globals['_ACTIONSPEC']._serialized_start=1501
-  _globals['_ACTIONSPEC']._serialized_end=1553
-  _globals['_LIMITS']._serialized_start=1556
-  _globals['_LIMITS']._serialized_end=1752
-  _globals['_POLICYINFO']._serialized_start=1755
-  _globals['_POLICYINFO']._serialized_end=2198
-  _globals['_POLICY']._serialized_start=2201
-  _globals['_POLICY']._serialized_end=2632
+  _globals['_SAMPLER_DDPM']._serialized_end=504
+  _globals['_SAMPLER_DDIM']._serialized_start=506
+  _globals['_SAMPLER_DDIM']._serialized_end=527
+  _globals['_STARTEPISODEREQUEST']._serialized_start=537
+  _globals['_STARTEPISODEREQUEST']._serialized_end=627
+  _globals['_STARTEPISODERESPONSE']._serialized_start=629
+  _globals['_STARTEPISODERESPONSE']._serialized_end=685
+  _globals['_ENDEPISODEREQUEST']._serialized_start=687
+  _globals['_ENDEPISODEREQUEST']._serialized_end=726
+  _globals['_ENDEPISODERESPONSE']._serialized_start=728
+  _globals['_ENDEPISODERESPONSE']._serialized_end=763
+  _globals['_PLANREQUEST']._serialized_start=766
+  _globals['_PLANREQUEST']._serialized_end=966
+  _globals['_SKILL']._serialized_start=968
+  _globals['_SKILL']._serialized_end=1009
+  _globals['_TENSOR']._serialized_start=1011
+  _globals['_TENSOR']._serialized_end=1048
+  _globals['_TIMING']._serialized_start=1051
+  _globals['_TIMING']._serialized_end=1192
+  _globals['_PLANRESPONSE']._serialized_start=1195
+  _globals['_PLANRESPONSE']._serialized_end=1451
+  _globals['_OBSERVATIONSPEC']._serialized_start=1453
+  _globals['_OBSERVATIONSPEC']._serialized_end=1514
+  _globals['_ACTIONSPEC']._serialized_start=1516
+  _globals['_ACTIONSPEC']._serialized_end=1568
+  _globals['_LIMITS']._serialized_start=1571
+  _globals['_LIMITS']._serialized_end=1767
+  _globals['_POLICYINFO']._serialized_start=1770
+  _globals['_POLICYINFO']._serialized_end=2213
+  _globals['_POLICY']._serialized_start=2216
+  _globals['_POLICY']._serialized_end=2647
 # @@protoc_insertion_point(module_scope)

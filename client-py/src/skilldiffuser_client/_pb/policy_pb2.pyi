@@ -46,8 +46,10 @@ class Observation(_message.Message):
 class Sampler(_message.Message):
     __slots__ = ("ddpm", "ddim")
     class Ddpm(_message.Message):
-        __slots__ = ()
-        def __init__(self) -> None: ...
+        __slots__ = ("steps",)
+        STEPS_FIELD_NUMBER: _ClassVar[int]
+        steps: int
+        def __init__(self, steps: _Optional[int] = ...) -> None: ...
     class Ddim(_message.Message):
         __slots__ = ("steps",)
         STEPS_FIELD_NUMBER: _ClassVar[int]
