@@ -1,8 +1,10 @@
 //! `skilldiffuser bench-serve`: serving latency and throughput on loopback.
 //!
 //! Starts the real server in-process on `127.0.0.1:0` with a checkpoint and drives it with the
-//! real gRPC client: per-step (no replan) and replan round trips, unary and streaming; then
-//! replans per second with 1, 4, 16 and 64 concurrent episodes (the batcher's effect).
+//! real gRPC client: per-step (no replan) and replan round trips, unary and streaming; then, with
+//! 1, 4, 16 and 64 concurrent episodes (each on its own connection, like separate environment
+//! processes), the batcher's effect on throughput: Plan calls per second at the model's own replan
+//! cadence, and replans per second when every call replans.
 
 use crate::serve::pb::{self, policy_client::PolicyClient};
 use crate::serve::{ServeConfig, serve};
@@ -25,7 +27,8 @@ pub struct BenchServeArgs {
     /// Concurrent episode counts for the throughput runs.
     #[arg(long, value_delimiter = ',', default_value = "1,4,16,64")]
     pub concurrency: Vec<usize>,
-    /// Replans per episode in each throughput run.
+    /// Replans per episode in each throughput run (at the model's cadence, the episode makes
+    /// `replans × replan_every` calls).
     #[arg(long, default_value_t = 10)]
     pub replans: usize,
 }
@@ -124,23 +127,29 @@ async fn stream(
     Ok((step, replan))
 }
 
+/// Plan calls per second over `n` concurrent episodes of `calls` calls each; `force` makes every
+/// call replan. Each episode has its own connection.
 async fn throughput(
-    c: &PolicyClient<Channel>,
+    addr: &str,
     dim: usize,
     n: usize,
-    replans: usize,
+    calls: usize,
+    force: bool,
     instr: &str,
 ) -> anyhow::Result<f64> {
+    let mut clients = Vec::with_capacity(n);
+    for i in 0..n {
+        let mut c = PolicyClient::new(Channel::from_shared(addr.to_owned())?.connect().await?);
+        let id = format!("bench-tp-{force}-{n}-{i}");
+        start(&mut c, &id, instr).await?;
+        clients.push((c, id));
+    }
     let t = Instant::now();
     let mut tasks = Vec::new();
-    for i in 0..n {
-        let mut c = c.clone();
-        let instr = instr.to_owned();
+    for (mut c, id) in clients {
         tasks.push(tokio::spawn(async move {
-            let id = format!("bench-tp-{n}-{i}");
-            start(&mut c, &id, &instr).await?;
-            for _ in 0..replans {
-                c.plan(request(&id, dim, true)).await?;
+            for _ in 0..calls {
+                c.plan(request(&id, dim, force)).await?;
             }
             anyhow::Ok(())
         }));
@@ -148,7 +157,7 @@ async fn throughput(
     for task in tasks {
         task.await??;
     }
-    Ok((n * replans) as f64 / t.elapsed().as_secs_f64())
+    Ok((n * calls) as f64 / t.elapsed().as_secs_f64())
 }
 
 /// Runs the benchmark and prints the tables.
@@ -170,7 +179,7 @@ pub fn run(args: &BenchServeArgs) -> anyhow::Result<()> {
         let server = tokio::spawn(serve(listener, None, cfg, async move {
             let _ = stopped.await;
         }));
-        let ch = Channel::from_shared(addr)?.connect().await?;
+        let ch = Channel::from_shared(addr.clone())?.connect().await?;
         let mut c = PolicyClient::new(ch);
         let info = loop {
             match c.get_policy_info(pb::GetPolicyInfoRequest {}).await {
@@ -209,12 +218,24 @@ pub fn run(args: &BenchServeArgs) -> anyhow::Result<()> {
                 pct(r, 0.9)
             );
         }
-        println!("\n| concurrent episodes | replans/s | × one episode |\n|---|---|---|");
-        let mut base = None;
+        println!(
+            "\n| concurrent episodes | Plan calls/s (replan every {}) | × one | replans/s (every call) | × one |\n|---|---|---|---|---|",
+            info.replan_every
+        );
+        let cadence = args.replans * info.replan_every.max(1) as usize;
+        let (mut base_calls, mut base_replans) = (None, None);
         for &n in &args.concurrency {
-            let rate = throughput(&c, dim, n, args.replans, &instr).await?;
-            let b = *base.get_or_insert(rate);
-            println!("| {n} | {rate:.1} | {:.2} |", rate / b);
+            let calls = throughput(&addr, dim, n, cadence, false, &instr).await?;
+            let replans = throughput(&addr, dim, n, args.replans, true, &instr).await?;
+            let (bc, br) = (
+                *base_calls.get_or_insert(calls),
+                *base_replans.get_or_insert(replans),
+            );
+            println!(
+                "| {n} | {calls:.0} | {:.2} | {replans:.1} | {:.2} |",
+                calls / bc,
+                replans / br
+            );
         }
         let _ = stop.send(());
         server.await??;

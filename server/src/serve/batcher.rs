@@ -57,12 +57,22 @@ async fn run(
                 None => return,
             }
         }
-        // Gather for up to `max_wait`, or until a full batch is queued.
-        let deadline = tokio::time::Instant::now() + max_wait;
+        // Take what is already queued without waiting: a timer, even one due now, fires only
+        // on the runtime's next 1 ms tick, which once cost every step a millisecond.
         while pending.len() < max_batch {
-            match tokio::time::timeout_at(deadline, rx.recv()).await {
-                Ok(Some(q)) => pending.push_back(q),
-                Ok(None) | Err(_) => break,
+            match rx.try_recv() {
+                Ok(q) => pending.push_back(q),
+                Err(_) => break,
+            }
+        }
+        // Then gather for up to `max_wait`, or until a full batch is queued.
+        if !max_wait.is_zero() {
+            let deadline = tokio::time::Instant::now() + max_wait;
+            while pending.len() < max_batch {
+                match tokio::time::timeout_at(deadline, rx.recv()).await {
+                    Ok(Some(q)) => pending.push_back(q),
+                    Ok(None) | Err(_) => break,
+                }
             }
         }
         pending.retain(|q| !q.job.reply.is_closed());
