@@ -34,8 +34,8 @@ def env():
 def test_predicate_fires_for_exactly_its_motion(env, task):
     """Over 6 evaluation starts the task's predicate fires under its expert (and is what the
     episode's success says) and no other task's predicate fires, except where the real contacts
-    push a second object along (measured ≤ 7% of starts: a mug into the other, the faucet handle
-    brushed by the gripper's base)."""
+    push a second object along (over 100 starts: 13% for the black mug, 11% for the white mug, 4%
+    for closing the drawer, none otherwise; docs/lorel.md)."""
     motion = TASKS[task]
     k = list(TASKS).index(task)
     successes, clean = 0, 0

@@ -3,12 +3,14 @@
 - :func:`success_bar_chart`: per-task success rates with 95% Wilson intervals and the average.
 - :func:`skill_heatmap`: the paper's interpretability figure, which skills the planner chose for
   which instruction words.
+- :func:`frame_montage`: a grid of rendered frames (the LOReL montages in docs/lorel/).
 """
 
 from __future__ import annotations
 
 import pathlib
 import re
+import textwrap
 from collections.abc import Iterable, Mapping
 
 import numpy as np
@@ -165,7 +167,7 @@ def frame_montage(rows: Iterable[tuple[str, list[np.ndarray]]], path: str | path
     rows = list(rows)
     columns = list(columns)
     ncol = max(len(f) for _, f in rows)
-    fig = _figure(1.9 * ncol + 0.4, 2.0 * len(rows) + 0.5)
+    fig = _figure(1.9 * ncol + 0.4, 2.0 * len(rows) + 0.9)
     for i, (label, frames) in enumerate(rows):
         for j, frame in enumerate(frames):
             ax = fig.add_subplot(len(rows), ncol, i * ncol + j + 1)
@@ -173,7 +175,8 @@ def frame_montage(rows: Iterable[tuple[str, list[np.ndarray]]], path: str | path
             ax.set_xticks([])
             ax.set_yticks([])
             if i == 0 and j < len(columns):
-                ax.set_title(columns[j], fontsize=8)
+                title = "\n".join(textwrap.fill(line, 24) for line in columns[j].split("\n"))
+                ax.set_title(title, fontsize=8)
             if j == 0:
                 ax.set_ylabel(label, fontsize=9)
     fig.tight_layout()

@@ -1,4 +1,5 @@
-"""Environments the evaluation and collection commands run: Meta-World MT10 (state or image)."""
+"""Environments the evaluation and collection commands run: Meta-World MT10 (state or image), and the
+LOReL-style tabletop (:mod:`.lorel`, imported on its own: it is not re-exported here)."""
 
 from .metaworld import MT10_INSTRUCTIONS, MT10_TASKS, Mt10Env, make_mt10
 

@@ -169,6 +169,16 @@ def _mug(motion: Motion, state: np.ndarray) -> list[Waypoint]:
             Waypoint(on_mug(travel * push, PUSH_Z), 0.0)]
 
 
+def leave(previous: Motion, state: np.ndarray) -> list[Waypoint]:
+    """Waypoints that free the hand after ``previous`` before the next motion is planned: after
+    opening the drawer the fingers are behind the handle's bar, so they rise over it and back off."""
+    if previous.obj == "drawer" and previous.direction == "open":
+        x, y = float(state[HAND][0]), float(state[HAND][1])
+        return [Waypoint(_fixed(x, y, OVER_BAR_Z), 0.03, 0.01),
+                Waypoint(lambda s: np.array([0.06 + s[DRAWER], 0.55, OVER_BAR_Z]), 0.04)]
+    return []
+
+
 def plan(motion: Motion, state: np.ndarray) -> list[Waypoint]:
     """The waypoints that perform ``motion`` from ``state`` (12-d, :mod:`.lorel`)."""
     if motion.obj == "drawer":
@@ -189,6 +199,7 @@ class Expert:
         self._target: np.ndarray | None = None  # our estimate of the mocap target
         self._pending: np.ndarray | None = None  # the last action, until executed() says otherwise
         self._waypoints: list[Waypoint] = []
+        self._leaving = False  # following leave() before planning the current part
 
     def executed(self, action: np.ndarray) -> None:
         """Tells the expert which action was really taken (e.g. its own plus noise), so that its
@@ -206,11 +217,19 @@ class Expert:
             self._waypoints = plan(self.motions[0], state)
         elif self._pending is not None:
             self.executed(self._pending)
-        if self.motions[self._part].holds(self._start, state) and self._part + 1 < len(self.motions):
+        if not self._leaving and self._part + 1 < len(self.motions) and \
+                self.motions[self._part].holds(self._start, state):
+            previous = self.motions[self._part]
             self._part, self._stage, self._start = self._part + 1, 0, state.copy()
-            self._waypoints = plan(self.motions[self._part], state)
+            self._waypoints = leave(previous, state)
+            self._leaving = bool(self._waypoints)
+            if not self._leaving:
+                self._waypoints = plan(self.motions[self._part], state)
         while self._stage < len(self._waypoints) - 1 and self._waypoints[self._stage].reached(hand, state):
             self._stage += 1
+        if self._leaving and self._waypoints[-1].reached(hand, state):
+            self._leaving, self._stage = False, 0
+            self._waypoints = plan(self.motions[self._part], state)
         goal = self._waypoints[self._stage].at(state)
         want = np.clip(hand + LEAD * (goal - hand), HAND_LOW, HAND_HIGH)
         delta = np.clip((want - self._target) / ACTION_SCALE, -1.0, 1.0)
