@@ -160,8 +160,8 @@ def _mug(motion: Motion, state: np.ndarray) -> list[Waypoint]:
     def on_mug(offset: np.ndarray, z: float):
         return lambda s: np.r_[np.asarray(s[sl][:2], dtype=np.float64) + offset, z]
 
-    # Travel low: the pads then cross a mug's height and the gripper's base passes under nothing
-    # but can be steered round the faucet handle.
+    # Down to pushing height first, then travel there: no height clears both the mugs (pads) and
+    # the faucet handle (the gripper's base), so the route goes round them instead.
     route = [Waypoint(_fixed(*hand, PUSH_Z), 0.03, 0.02)]
     if via is not None:
         route.append(Waypoint(_fixed(*via, PUSH_Z), 0.03))
