@@ -39,10 +39,12 @@ def run_one(name: str, sampler: str, weights: str, a: argparse.Namespace) -> dic
         return json.loads(results.read_text())
     addr = f"127.0.0.1:{free_port()}"
     env = dict(os.environ, RAYON_NUM_THREADS="1")
+    out.mkdir(parents=True, exist_ok=True)
+    log = open(out / "server.log", "w")  # noqa: SIM115 — closed with the server below
     server = subprocess.Popen(
         [str(a.binary), "serve", "--checkpoint", str(a.checkpoint), "--addr", addr,
          "--metrics-addr", "off", "--sampler", sampler, "--weights", weights],
-        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        env=env, stdout=subprocess.DEVNULL, stderr=log)
     try:
         cmd = ["skilldiffuser-eval", "mt10", "--server", addr, "--episodes", str(a.episodes),
                "--seeds", *map(str, a.seeds), "--workers", str(a.workers), "--out", str(out)]
@@ -56,6 +58,7 @@ def run_one(name: str, sampler: str, weights: str, a: argparse.Namespace) -> dic
     finally:
         server.send_signal(signal.SIGTERM)
         server.wait(timeout=60)
+        log.close()
 
 
 def steps_of(sampler: str, timesteps: int) -> int:

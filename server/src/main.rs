@@ -193,6 +193,10 @@ fn init_logs(format: LogFormat) {
     let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
+        // A log line that cannot be written (stderr a closed pipe) is dropped; reporting it
+        // would `eprintln!` to the same stderr and panic the task that logged, e.g. the one that
+        // turns SIGTERM into a shutdown, leaving the server running.
+        .log_internal_errors(false)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()));
     match format {
         LogFormat::Human => builder.init(),

@@ -120,3 +120,52 @@ async fn sigterm_finishes_the_in_flight_plan_then_exits_cleanly() {
         "no longer accepting"
     );
 }
+
+#[test]
+fn sigterm_stops_a_server_whose_stderr_reader_has_gone() {
+    // A supervisor that reads the server's log and dies: every later log line fails with EPIPE.
+    // That once panicked the task that turns SIGTERM into a shutdown (tracing reported the failed
+    // write with `eprintln!`), and the server ran on until SIGKILL.
+    let tmp = tempfile::tempdir().unwrap();
+    let ck = slow_checkpoint(tmp.path());
+    let mut child = Command::new(env!("CARGO_BIN_EXE_skilldiffuser"))
+        .args([
+            "serve",
+            "--addr",
+            "127.0.0.1:0",
+            "--metrics-addr",
+            "off",
+            "--checkpoint",
+        ])
+        .arg(&ck)
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stderr = BufReader::new(child.stderr.take().unwrap());
+    let mut line = String::new();
+    while !line.contains("serving") {
+        line.clear();
+        assert!(
+            stderr.read_line(&mut line).unwrap() > 0,
+            "the server exited early"
+        );
+    }
+    drop(stderr);
+    let kill = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(kill.success());
+    let deadline = std::time::Instant::now() + Duration::from_secs(20);
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        if std::time::Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("still running 20 s after SIGTERM");
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    assert!(status.success(), "exit status {status:?}");
+}
