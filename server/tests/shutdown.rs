@@ -15,11 +15,9 @@ fn slow_checkpoint(dir: &std::path::Path) -> std::path::PathBuf {
     common::train_left_right(dir, "slow", config, 2, 10)
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn sigterm_finishes_the_in_flight_plan_then_exits_cleanly() {
-    let tmp = tempfile::tempdir().unwrap();
-    let ck = slow_checkpoint(tmp.path());
-    let mut child = Command::new(env!("CARGO_BIN_EXE_skilldiffuser"))
+/// `skilldiffuser serve` on an ephemeral port, its log on a pipe.
+fn spawn_server(checkpoint: &std::path::Path) -> std::process::Child {
+    Command::new(env!("CARGO_BIN_EXE_skilldiffuser"))
         .args([
             "serve",
             "--addr",
@@ -28,10 +26,17 @@ async fn sigterm_finishes_the_in_flight_plan_then_exits_cleanly() {
             "off",
             "--checkpoint",
         ])
-        .arg(&ck)
+        .arg(checkpoint)
         .stderr(Stdio::piped())
         .spawn()
-        .unwrap();
+        .unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_finishes_the_in_flight_plan_then_exits_cleanly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ck = slow_checkpoint(tmp.path());
+    let mut child = spawn_server(&ck);
     let (tx, rx) = std::sync::mpsc::channel::<String>();
     let stderr = child.stderr.take().unwrap();
     std::thread::spawn(move || {
@@ -128,19 +133,7 @@ fn sigterm_stops_a_server_whose_stderr_reader_has_gone() {
     // write with `eprintln!`), and the server ran on until SIGKILL.
     let tmp = tempfile::tempdir().unwrap();
     let ck = slow_checkpoint(tmp.path());
-    let mut child = Command::new(env!("CARGO_BIN_EXE_skilldiffuser"))
-        .args([
-            "serve",
-            "--addr",
-            "127.0.0.1:0",
-            "--metrics-addr",
-            "off",
-            "--checkpoint",
-        ])
-        .arg(&ck)
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut child = spawn_server(&ck);
     let mut stderr = BufReader::new(child.stderr.take().unwrap());
     let mut line = String::new();
     while !line.contains("serving") {
