@@ -55,14 +55,86 @@ impl CustomOp1 for PackedConv {
     }
 }
 
+/// `eˣ` for `x ≤ 88` without a libm call, so that loops over it vectorise: `2ⁿ · p(r)` with
+/// `x = n·ln 2 + r`, `|r| ≤ ln 2 / 2`, and a degree-6 Taylor polynomial (relative error < 3e-7).
+#[inline(always)]
+fn exp_approx(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    const ROUND: f32 = 12_582_912.0; // 1.5·2²³: adding and subtracting it rounds to an integer
+    let x = x.max(-87.0).min(88.0);
+    let shifted = x * LOG2E + ROUND; // 1.5·2²³ + n: n sits in the low mantissa bits
+    let n = shifted - ROUND;
+    let r = x - n * LN2_HI - n * LN2_LO;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r / 720.0)))));
+    // 2ⁿ from the bits, with integer arithmetic only (a float-to-int cast would not vectorise).
+    let k = shifted.to_bits().wrapping_sub(ROUND.to_bits());
+    p * f32::from_bits(k.wrapping_add(127) << 23)
+}
+
 /// Mish with one `exp`: `tanh(ln(1 + u)) = (u² + 2u) / (u² + 2u + 2)` for `u = eˣ`.
+#[inline(always)]
 fn mish(x: f32) -> f32 {
-    if x > 20.0 {
-        return x; // tanh(softplus(x)) = 1 in f32; u² would overflow past x ≈ 44
-    }
-    let u = x.exp();
+    let u = exp_approx(x.min(20.0));
     let n = u * (u + 2.0);
-    x * n / (n + 2.0)
+    // Past 20, tanh(softplus(x)) = 1 in f32 (and u² would overflow past x ≈ 44).
+    if x > 20.0 { x } else { x * n / (n + 2.0) }
+}
+
+/// Sum with eight independent partial sums (vectorisable; order differs from a serial sum).
+#[inline(always)]
+fn lane_sum(xs: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    let mut acc = [0f32; 8];
+    let chunks = xs.chunks_exact(8);
+    let tail: f32 = chunks.remainder().iter().map(|&x| f(x)).sum();
+    for chunk in chunks {
+        for (a, &x) in acc.iter_mut().zip(chunk) {
+            *a += f(x);
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+/// GroupNorm then Mish of one sample `(L, C)` into `dst`.
+#[inline(always)]
+fn group_norm_mish(op: &GroupNormMish, sample: &[f32], dst: &mut [f32], c: usize) {
+    let (groups, cg) = (op.groups, c / op.groups);
+    let n = (sample.len() / c * cg) as f32;
+    let mut mean = vec![0f32; groups];
+    for row in sample.chunks_exact(c) {
+        for (m, part) in mean.iter_mut().zip(row.chunks_exact(cg)) {
+            *m += lane_sum(part, |x| x);
+        }
+    }
+    mean.iter_mut().for_each(|m| *m /= n);
+    let mut var = vec![0f32; groups];
+    for row in sample.chunks_exact(c) {
+        for ((v, part), &m) in var.iter_mut().zip(row.chunks_exact(cg)).zip(&mean) {
+            *v += lane_sum(part, |x| (x - m) * (x - m));
+        }
+    }
+    // y = x·scale + shift per channel, with the group's statistics folded in.
+    let mut scale = vec![0f32; c];
+    let mut shift = vec![0f32; c];
+    for ch in 0..c {
+        let g = ch / cg;
+        scale[ch] = op.weight[ch] / (var[g] / n + 1e-5).sqrt();
+        shift[ch] = op.bias[ch] - mean[g] * scale[ch];
+    }
+    for (drow, row) in dst.chunks_exact_mut(c).zip(sample.chunks_exact(c)) {
+        for (((d, &x), &a), &b) in drow.iter_mut().zip(row).zip(&scale).zip(&shift) {
+            *d = mish(x * a + b);
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn group_norm_mish_avx512(op: &GroupNormMish, sample: &[f32], dst: &mut [f32], c: usize) {
+    group_norm_mish(op, sample, dst, c) // the same loops, vectorised 16 wide
 }
 
 /// GroupNorm (affine, ε = 1e-5) then Mish over `(B, L, C)`.
@@ -87,26 +159,17 @@ impl CustomOp1 for GroupNormMish {
                 self.weight.len()
             )
         }
-        let cg = c / self.groups;
-        let n = (l * cg) as f32;
-        let mut out = vec![0f32; x.len()];
-        for bi in 0..b {
-            let sample = &x[bi * l * c..(bi + 1) * l * c];
-            let dst = &mut out[bi * l * c..(bi + 1) * l * c];
-            for g in 0..self.groups {
-                let group =
-                    || (0..l).flat_map(move |li| &sample[li * c + g * cg..li * c + (g + 1) * cg]);
-                let mean = group().sum::<f32>() / n;
-                let var = group().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
-                let rstd = 1.0 / (var + 1e-5).sqrt();
-                for li in 0..l {
-                    for ch in g * cg..(g + 1) * cg {
-                        let y =
-                            (sample[li * c + ch] - mean) * rstd * self.weight[ch] + self.bias[ch];
-                        dst[li * c + ch] = mish(y);
-                    }
-                }
+        let mut out = vec![0f32; b * l * c];
+        #[cfg(target_arch = "x86_64")]
+        let avx512 = std::arch::is_x86_feature_detected!("avx512f");
+        for (sample, dst) in x.chunks_exact(l * c).zip(out.chunks_exact_mut(l * c)) {
+            #[cfg(target_arch = "x86_64")]
+            if avx512 {
+                // SAFETY: the CPU has AVX-512F (checked above).
+                unsafe { group_norm_mish_avx512(self, sample, dst, c) };
+                continue;
             }
+            group_norm_mish(self, sample, dst, c);
         }
         Ok((CpuStorage::F32(out), layout.shape().clone()))
     }
@@ -115,6 +178,24 @@ impl CustomOp1 for GroupNormMish {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn fused_group_norm_mish_matches_the_primitives() -> candle_core::Result<()> {
+        use candle_core::{Device, Module, Tensor};
+        let store = crate::policy::params::ParamStore::new(0);
+        let norm = crate::policy::conv1d::GroupNorm::new(4, 24, store.var_builder())?;
+        let x = (Tensor::randn(0f32, 3f32, (3, 5, 24), &Device::Cpu)? + 1.5)?;
+        let want = crate::policy::layers::mish(&norm.forward(&x)?)?;
+        let op = GroupNormMish {
+            weight: vec![1.0; 24],
+            bias: vec![0.0; 24],
+            groups: 4,
+        };
+        let got = x.apply_op1_no_bwd(&op)?;
+        let err = (got - want)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(err < 1e-5, "{err}");
+        Ok(())
+    }
 
     #[test]
     fn one_exp_mish_matches_the_definition() {
