@@ -63,6 +63,7 @@ fn exp_approx(x: f32) -> f32 {
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
     const ROUND: f32 = 12_582_912.0; // 1.5·2²³: adding and subtracting it rounds to an integer
+    #[allow(clippy::manual_clamp)] // max/min vectorise; clamp keeps NaN and does not
     let x = x.max(-87.0).min(88.0);
     let shifted = x * LOG2E + ROUND; // 1.5·2²³ + n: n sits in the low mantissa bits
     let n = shifted - ROUND;
