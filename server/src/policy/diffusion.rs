@@ -299,6 +299,18 @@ pub fn sample(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn samplers_parse_from_the_command_line() {
+        assert_eq!("ddpm".parse(), Ok(Sampler::Ddpm { steps: None }));
+        assert_eq!("ddpm:20".parse(), Ok(Sampler::Ddpm { steps: Some(20) }));
+        assert_eq!("ddim:10".parse(), Ok(Sampler::Ddim { steps: 10 }));
+        for bad in ["ddim", "ddim:0", "ddim:x", "ddpm:", "euler:5"] {
+            assert!(bad.parse::<Sampler>().is_err(), "{bad}");
+        }
+        assert_eq!(Sampler::Ddpm { steps: None }.steps(200), 200);
+        assert_eq!(Sampler::Ddpm { steps: Some(500) }.steps(200), 200);
+    }
     use crate::policy::params::ParamStore;
     use crate::policy::unet1d::UNetConfig;
 
