@@ -29,6 +29,7 @@ def test_info_matches_checkpoint(served, client):
     assert info.horizon == 4 == cfg["model"]["horizon"]
     assert info.replan_every == 3 == cfg["model"]["replan_every"]
     assert info.num_skills == cfg["model"]["vq"]["num_codes"] == 8
+    assert info.raw.weights == "f32"  # the server default (`serve --weights`)
     assert sorted(info.training_instructions) == sorted(cfg["instructions"])
     assert sorted(info.training_instructions) == sorted(MT10_INSTRUCTIONS[t] for t in served.tasks)
     weights = (served.checkpoint / "model.safetensors").read_bytes()

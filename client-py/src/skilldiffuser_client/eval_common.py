@@ -58,7 +58,8 @@ def server_json(info: PolicyInfo, address: str) -> dict:
                 server_version=info.raw.server_version, observation_kind=info.observation_kind,
                 observation_shape=list(info.observation_shape), horizon=info.horizon,
                 replan_every=info.replan_every, num_skills=info.num_skills,
-                training_instructions=info.training_instructions)
+                default_sampler=str(info.raw.default_sampler).replace("\n", " ").strip(),
+                weights=info.raw.weights, training_instructions=info.training_instructions)
 
 
 def check_observation(info: PolicyInfo, address: str, suite: str, state_shape: tuple[int, ...],

@@ -27,6 +27,8 @@ pub struct ModelInfo {
     pub model_id: String,
     /// Tokens per instruction, at most.
     pub max_tokens: usize,
+    /// Precision of the planning U-Net's weights.
+    pub weights: WeightPrecision,
 }
 
 /// One episode step waiting for the model.
@@ -193,6 +195,7 @@ fn load(cfg: &BackendConfig) -> anyhow::Result<(LoadedModel, LanguageEncoder, Mo
         sha256: loaded.sha256.clone(),
         model_id,
         max_tokens,
+        weights: cfg.weights,
     };
     Ok((loaded, encoder, info))
 }

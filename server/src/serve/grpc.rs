@@ -9,6 +9,7 @@ use super::error::ServeError;
 use super::metrics::Metrics;
 use super::pb;
 use crate::policy::StepInput;
+use crate::policy::packed::WeightPrecision;
 use std::pin::Pin;
 use std::sync::Arc;
 use std::time::Instant;
@@ -256,6 +257,11 @@ impl pb::policy_server::Policy for PolicyService {
                     max_instruction_tokens: info.max_tokens as u32,
                     ..self.info_limits
                 }),
+                weights: match info.weights {
+                    WeightPrecision::F32 => "f32",
+                    WeightPrecision::Bf16 => "bf16",
+                }
+                .into(),
             }
         });
         self.finish("GetPolicyInfo", start, r)

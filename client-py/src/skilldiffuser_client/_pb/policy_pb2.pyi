@@ -202,7 +202,7 @@ class Limits(_message.Message):
     def __init__(self, max_episodes: _Optional[int] = ..., episode_idle_ttl_ms: _Optional[int] = ..., max_instruction_bytes: _Optional[int] = ..., max_instruction_tokens: _Optional[int] = ..., max_batch_size: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., max_in_flight: _Optional[int] = ...) -> None: ...
 
 class PolicyInfo(_message.Message):
-    __slots__ = ("model_id", "checkpoint_sha256", "server_version", "observation", "action", "horizon", "replan_every", "num_skills", "diffusion_steps", "default_sampler", "guidance_weight", "language_encoder", "training_instructions", "limits")
+    __slots__ = ("model_id", "checkpoint_sha256", "server_version", "observation", "action", "horizon", "replan_every", "num_skills", "diffusion_steps", "default_sampler", "guidance_weight", "language_encoder", "training_instructions", "limits", "weights")
     MODEL_ID_FIELD_NUMBER: _ClassVar[int]
     CHECKPOINT_SHA256_FIELD_NUMBER: _ClassVar[int]
     SERVER_VERSION_FIELD_NUMBER: _ClassVar[int]
@@ -217,6 +217,7 @@ class PolicyInfo(_message.Message):
     LANGUAGE_ENCODER_FIELD_NUMBER: _ClassVar[int]
     TRAINING_INSTRUCTIONS_FIELD_NUMBER: _ClassVar[int]
     LIMITS_FIELD_NUMBER: _ClassVar[int]
+    WEIGHTS_FIELD_NUMBER: _ClassVar[int]
     model_id: str
     checkpoint_sha256: str
     server_version: str
@@ -231,4 +232,5 @@ class PolicyInfo(_message.Message):
     language_encoder: str
     training_instructions: _containers.RepeatedScalarFieldContainer[str]
     limits: Limits
-    def __init__(self, model_id: _Optional[str] = ..., checkpoint_sha256: _Optional[str] = ..., server_version: _Optional[str] = ..., observation: _Optional[_Union[ObservationSpec, _Mapping]] = ..., action: _Optional[_Union[ActionSpec, _Mapping]] = ..., horizon: _Optional[int] = ..., replan_every: _Optional[int] = ..., num_skills: _Optional[int] = ..., diffusion_steps: _Optional[int] = ..., default_sampler: _Optional[_Union[Sampler, _Mapping]] = ..., guidance_weight: _Optional[float] = ..., language_encoder: _Optional[str] = ..., training_instructions: _Optional[_Iterable[str]] = ..., limits: _Optional[_Union[Limits, _Mapping]] = ...) -> None: ...
+    weights: str
+    def __init__(self, model_id: _Optional[str] = ..., checkpoint_sha256: _Optional[str] = ..., server_version: _Optional[str] = ..., observation: _Optional[_Union[ObservationSpec, _Mapping]] = ..., action: _Optional[_Union[ActionSpec, _Mapping]] = ..., horizon: _Optional[int] = ..., replan_every: _Optional[int] = ..., num_skills: _Optional[int] = ..., diffusion_steps: _Optional[int] = ..., default_sampler: _Optional[_Union[Sampler, _Mapping]] = ..., guidance_weight: _Optional[float] = ..., language_encoder: _Optional[str] = ..., training_instructions: _Optional[_Iterable[str]] = ..., limits: _Optional[_Union[Limits, _Mapping]] = ..., weights: _Optional[str] = ...) -> None: ...
