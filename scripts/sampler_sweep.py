@@ -1,6 +1,7 @@
 """MT10 success rate against the sampler's step count, one checkpoint, one protocol.
 
-For each sampler (``ddpm``, ``ddpm:K`` respaced ancestral, ``ddim:K``) and weight precision, starts
+For each sampler (``ddpm``, ``ddpm:K`` respaced ancestral, ``ddim:K``; ``@bf16`` appended runs that
+one with bf16 weights, e.g. ``ddim:10@bf16``) and each ``--weights`` precision, starts
 ``skilldiffuser serve --sampler S --weights W`` on the checkpoint, runs ``skilldiffuser-eval mt10``
 with the same seeds and episodes, and collects the average success (Wilson 95% interval). Writes ``success_vs_steps.json`` and ``success_vs_steps.png``
 into ``--out``. Runs already in ``--out/runs/<name>/results.json`` are reused (``--fresh`` redoes
@@ -88,7 +89,7 @@ def plot(rows: list[dict], path: pathlib.Path) -> None:
     ax.set_xlabel("denoising steps per replan")
     ax.set_ylabel("MT10 average success (%)")
     n = rows[0]["episodes"] if rows else 0
-    ax.set_title(f"Success vs sampler steps (same checkpoint and seeds, {n} episodes each)")
+    ax.set_title(f"One checkpoint, same {n} episodes per point", fontsize=10)
     ax.grid(True, alpha=0.3)
     ax.legend()
     fig.tight_layout()
@@ -110,21 +111,22 @@ def main(argv: list[str] | None = None) -> int:
     diffusion = json.loads((a.checkpoint / "config.json").read_text())["model"]["diffusion"]
     timesteps = diffusion["schedule"]["timesteps"]
     rows = []
-    for weights in a.weights:
-        for sampler in a.samplers:
-            name = f"{sampler.replace(':', '-')}-{weights}"
-            res = run_one(name, sampler, weights, a)
-            avg = res["overall"]
-            rows.append({
-                "sampler": sampler, "family": sampler.split(":")[0].upper(),
-                "steps": steps_of(sampler, timesteps), "weights": weights,
-                "success": avg["rate"], "ci": avg["ci"], "episodes": avg["n"],
-                "successes": avg["successes"], "per_seed": avg["per_seed"],
-                "per_task": {t: v["rate"] for t, v in res["tasks"].items()},
-                "wall_s": res.get("sweep", {}).get("wall_s"),
-            })
-            print(f"[sweep] {name}: {100 * avg['rate']:.1f}% "
-                  f"[{100 * avg['ci'][0]:.1f}, {100 * avg['ci'][1]:.1f}]", flush=True)
+    plan = [(s.split("@")[0], s.split("@")[1]) if "@" in s else (s, w)
+            for w in a.weights for s in a.samplers if "@" not in s or w == a.weights[0]]
+    for sampler, weights in plan:
+        name = f"{sampler.replace(':', '-')}-{weights}"
+        res = run_one(name, sampler, weights, a)
+        avg = res["overall"]
+        rows.append({
+            "sampler": sampler, "family": sampler.split(":")[0].upper(),
+            "steps": steps_of(sampler, timesteps), "weights": weights,
+            "success": avg["rate"], "ci": avg["ci"], "episodes": avg["n"],
+            "successes": avg["successes"], "per_seed": avg["per_seed"],
+            "per_task": {t: v["rate"] for t, v in res["tasks"].items()},
+            "wall_s": res.get("sweep", {}).get("wall_s"),
+        })
+        print(f"[sweep] {name}: {100 * avg['rate']:.1f}% "
+              f"[{100 * avg['ci'][0]:.1f}, {100 * avg['ci'][1]:.1f}]", flush=True)
     a.out.mkdir(parents=True, exist_ok=True)
     doc = {"checkpoint": str(a.checkpoint.relative_to(REPO) if a.checkpoint.is_relative_to(REPO)
                              else a.checkpoint),
