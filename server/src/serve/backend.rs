@@ -61,6 +61,8 @@ enum Command {
     Plan {
         sampler: Sampler,
         jobs: Vec<PlanJob>,
+        /// Fired when the batch is done.
+        done: oneshot::Sender<()>,
     },
 }
 
@@ -110,7 +112,14 @@ impl Backend {
                         Command::Encode { text, reply } => {
                             let _ = reply.send(encode(&encoder, &text));
                         }
-                        Command::Plan { sampler, jobs } => run_batch(&loaded, sampler, jobs),
+                        Command::Plan {
+                            sampler,
+                            jobs,
+                            done,
+                        } => {
+                            run_batch(&loaded, sampler, jobs);
+                            let _ = done.send(());
+                        }
                     }
                 }
             })
@@ -133,11 +142,23 @@ impl Backend {
     }
 
     /// Hands one batch (all with the same sampler) to the model thread.
-    pub async fn plan(&self, sampler: Sampler, jobs: Vec<PlanJob>) -> Result<(), ServeError> {
+    /// Hands one batch (all with the same sampler) to the model thread; the receiver resolves
+    /// when the model has finished it.
+    pub async fn plan(
+        &self,
+        sampler: Sampler,
+        jobs: Vec<PlanJob>,
+    ) -> Result<oneshot::Receiver<()>, ServeError> {
+        let (done, finished) = oneshot::channel();
         self.tx
-            .send(Command::Plan { sampler, jobs })
+            .send(Command::Plan {
+                sampler,
+                jobs,
+                done,
+            })
             .await
-            .map_err(|_| ServeError::Internal("the model thread stopped".into()))
+            .map_err(|_| ServeError::Internal("the model thread stopped".into()))?;
+        Ok(finished)
     }
 }
 

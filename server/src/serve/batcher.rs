@@ -3,9 +3,9 @@
 //! One task owns the queue. When a step arrives it takes every step already queued, waits at most
 //! `max_wait` for more (0 by default: under load, a batch is whatever queued while the model
 //! computed the previous one, and an idle server adds no latency), then hands the batch to the
-//! model thread. Steps that override the
-//! sampler are batched only with steps of the same sampler. The hand-off channel has room for
-//! one batch, so the next batch forms while the model computes the current one.
+//! model thread, and gathers the next batch while the model computes this one: a batch is handed
+//! over only when the previous one is done, so under load it holds everything that queued
+//! meanwhile. Steps that override the sampler are batched only with steps of the same sampler.
 
 use super::backend::{Backend, PlanJob};
 use crate::policy::Sampler;
@@ -50,12 +50,19 @@ async fn run(
     max_wait: Duration,
 ) {
     let mut pending: VecDeque<Queued> = VecDeque::new();
+    let mut in_flight: Option<tokio::sync::oneshot::Receiver<()>> = None;
     loop {
         if pending.is_empty() {
             match rx.recv().await {
                 Some(q) => pending.push_back(q),
                 None => return,
             }
+        }
+        // One batch at a time: while the model computes, steps queue here and all join the next
+        // batch. (Handing batches over as they formed sent every step alone into the model's
+        // queue, and concurrent episodes never batched.)
+        if let Some(done) = in_flight.take() {
+            let _ = done.await;
         }
         // Take what is already queued without waiting: a timer, even one due now, fires only
         // on the runtime's next 1 ms tick, which once cost every step a millisecond.
@@ -90,8 +97,9 @@ async fn run(
             }
         }
         pending = rest;
-        if backend.plan(sampler, batch).await.is_err() {
-            return;
+        match backend.plan(sampler, batch).await {
+            Ok(done) => in_flight = Some(done),
+            Err(_) => return,
         }
     }
 }
