@@ -184,8 +184,13 @@ pub fn run(args: &BenchServeArgs) -> anyhow::Result<()> {
         let info = loop {
             match c.get_policy_info(pb::GetPolicyInfoRequest {}).await {
                 Ok(i) => break i.into_inner(),
-                Err(s) if s.code() == tonic::Code::Unavailable => {
+                // Still loading, unless the server has stopped (a load error ends it).
+                Err(s) if s.code() == tonic::Code::Unavailable && !server.is_finished() => {
                     tokio::time::sleep(Duration::from_millis(50)).await
+                }
+                Err(_) if server.is_finished() => {
+                    server.await??;
+                    anyhow::bail!("the server stopped before serving")
                 }
                 Err(s) => anyhow::bail!("{s}"),
             }
