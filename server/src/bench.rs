@@ -15,6 +15,7 @@ use crate::policy::packed::WeightPrecision;
 use crate::policy::params::ParamStore;
 use crate::policy::planner::{EpisodeState, Observation, StepInput, plan_step};
 use crate::policy::{ModelConfig, Sampler};
+use anyhow::Context;
 use candle_core::{DType, Device, Tensor};
 use serde::Serialize;
 use std::path::PathBuf;
@@ -173,7 +174,10 @@ fn bench_config(name: &str, args: &BenchArgs, probes: &Probes) -> anyhow::Result
     for &precision in &args.weights {
         let mut model = SkillDiffuser::new(store.var_builder(), &cfg, UnetWeights::Ema)?;
         model.freeze_unet(precision)?;
-        let (macs, bytes) = model.unet.cost_per_sample(cfg.horizon);
+        let (macs, bytes) = model
+            .unet()
+            .context("bench measures diffusion planners; this config is flat_bc")?
+            .cost_per_sample(cfg.horizon);
         for &sampler in &samplers {
             let steps = sampler.steps(cfg.diffusion.schedule.timesteps);
             for &b in &args.batches {

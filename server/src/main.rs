@@ -182,6 +182,10 @@ struct TrainArgs {
     /// Language encoder directory (default: where scripts/setup-encoder.sh installs it).
     #[arg(long, env = "SKILLDIFFUSER_LANGUAGE_ENCODER")]
     language_encoder: Option<PathBuf>,
+    /// EfficientNet-Lite0 weights for image models (default: where scripts/setup-encoder.sh
+    /// installs them).
+    #[arg(long, env = "SKILLDIFFUSER_IMAGE_ENCODER")]
+    image_encoder: Option<PathBuf>,
     /// No progress output.
     #[arg(long)]
     quiet: bool,
@@ -278,6 +282,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 resume: a.resume,
                 steps: a.steps,
                 quiet: a.quiet,
+                image_encoder: a.image_encoder,
             };
             let s = train(&job, &enc)?;
             eprintln!(

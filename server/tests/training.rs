@@ -35,6 +35,7 @@ fn job(
         resume,
         steps,
         quiet: true,
+        image_encoder: None,
     }
 }
 

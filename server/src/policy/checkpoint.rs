@@ -112,7 +112,9 @@ pub fn load(dir: &Path) -> anyhow::Result<LoadedModel> {
     let sha256 = super::language::hex(&Sha256::digest(&bytes));
     // Rebuild so the modules that cache values at construction (normalisers) see the loaded ones.
     let model = SkillDiffuser::new(store.var_builder(), &model.cfg, UnetWeights::Ema)?;
-    if !model.vq.is_initialized()? {
+    if let Some(vq) = model.vq()
+        && !vq.is_initialized()?
+    {
         bail!(
             "{}: the codebook was never initialised (a checkpoint saved before training?)",
             weights.display()

@@ -3,6 +3,7 @@
 use super::diffusion::DiffusionConfig;
 use super::encoders::ObservationConfig;
 use super::inverse_dynamics::InverseDynamicsConfig;
+use super::language_mlp::PlannerKind;
 use super::skill_predictor::SkillPredictorConfig;
 use super::unet1d::UNetConfig;
 use super::vq::VqConfig;
@@ -31,6 +32,10 @@ impl Default for LanguageConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ModelConfig {
+    /// The method or one of its baselines (same data, same code paths; docs/images.md).
+    pub planner: PlannerKind,
+    /// Hidden width of the baselines' language MLP.
+    pub language_mlp_hidden: usize,
     /// What the policy observes.
     pub observation: ObservationConfig,
     /// Action size.
@@ -61,6 +66,8 @@ pub struct ModelConfig {
 impl Default for ModelConfig {
     fn default() -> Self {
         Self {
+            planner: PlannerKind::SkillDiffuser,
+            language_mlp_hidden: 256,
             observation: ObservationConfig::default(),
             action_dim: 5,
             action_low: vec![-1.0; 5],

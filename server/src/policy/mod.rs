@@ -11,6 +11,7 @@ pub mod encoders;
 pub mod inference_ops;
 pub mod inverse_dynamics;
 pub mod language;
+pub mod language_mlp;
 pub mod layers;
 pub mod model;
 pub mod normalizer;

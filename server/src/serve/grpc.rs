@@ -9,6 +9,8 @@ use super::error::ServeError;
 use super::metrics::Metrics;
 use super::pb;
 use crate::policy::StepInput;
+use crate::policy::encoders::ObservationConfig;
+use crate::policy::language_mlp::PlannerKind;
 use crate::policy::packed::WeightPrecision;
 use std::pin::Pin;
 use std::sync::Arc;
@@ -239,6 +241,10 @@ impl pb::policy_server::Policy for PolicyService {
                         "uint8"
                     }
                     .into(),
+                    encoder: match &m.observation {
+                        ObservationConfig::Image(c) => c.encoder.name(),
+                        ObservationConfig::State { .. } => String::new(),
+                    },
                 }),
                 action: Some(pb::ActionSpec {
                     dim: m.action_dim as u32,
@@ -247,7 +253,12 @@ impl pb::policy_server::Policy for PolicyService {
                 }),
                 horizon: m.horizon as u32,
                 replan_every: m.replan_every as u32,
-                num_skills: m.vq.num_codes as u32,
+                num_skills: if m.planner == PlannerKind::SkillDiffuser {
+                    m.vq.num_codes as u32
+                } else {
+                    0
+                },
+                planner: m.planner.name().into(),
                 diffusion_steps: m.diffusion.schedule.timesteps as u32,
                 default_sampler: Some(convert::sampler_to_pb(m.diffusion.sampler)),
                 guidance_weight: m.diffusion.guidance_weight as f32,

@@ -57,6 +57,8 @@ pub struct Batch {
     pub inv_next: Tensor,
     /// Target actions `(B, A)`.
     pub inv_actions: Tensor,
+    /// Actions at the windows' current steps `(B, A)` (the flat baseline's targets).
+    pub window_actions: Tensor,
 }
 
 impl LatentData {
@@ -124,8 +126,14 @@ impl LatentData {
     pub fn sample(&self, b: usize, h: usize, c: usize, rng: &mut Rng) -> Result<Batch> {
         let dev = Device::Cpu;
         let (d, a) = (self.latent_dim, self.action_dim);
-        let (mut ctx, mut cmask, mut ts, mut plans, mut inst) =
-            (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let (mut ctx, mut cmask, mut ts, mut plans, mut inst, mut wact) = (
+            Vec::new(),
+            Vec::new(),
+            Vec::new(),
+            Vec::new(),
+            Vec::new(),
+            Vec::new(),
+        );
         for _ in 0..b {
             let (e, t) = self.windows[rng.below(self.windows.len())];
             for j in 0..c {
@@ -147,6 +155,7 @@ impl LatentData {
                 plans.extend(self.displacement(e, t, k));
             }
             inst.push(self.episodes[e].instruction as u32);
+            wact.extend_from_slice(&self.episodes[e].actions[t * a..(t + 1) * a]);
         }
         let (mut s0, mut s1, mut act) = (Vec::new(), Vec::new(), Vec::new());
         for _ in 0..b {
@@ -168,6 +177,7 @@ impl LatentData {
             inv_s: Tensor::from_vec(s0, (b, d), &dev)?,
             inv_next: Tensor::from_vec(s1, (b, d), &dev)?,
             inv_actions: Tensor::from_vec(act, (b, a), &dev)?,
+            window_actions: Tensor::from_vec(wact, (b, a), &dev)?,
         })
     }
 }

@@ -8,19 +8,20 @@
 use super::adamw::{AdamW, AdamWParams};
 use super::batches::{InstructionTable, LatentData, LatentEpisode};
 use super::config::{TrainConfig, TrainFile, check_against_data};
-use super::dataset::{Dataset, Observations};
+use super::dataset::Dataset;
+use super::latents::encode_episodes;
 use super::progress::Progress;
 use super::snapshot::{CheckpointMeta, TrainerState, save_all, training_dir};
 use crate::policy::checkpoint;
-use crate::policy::encoders::{ObservationBatch, ObservationEncoder};
+use crate::policy::diffusion;
+use crate::policy::encoders::efficientnet;
 use crate::policy::language::LanguageEncoder;
-use crate::policy::model::{SkillDiffuser, UnetWeights};
+use crate::policy::model::{Condition, Policy, SkillDiffuser, UnetWeights};
 use crate::policy::normalizer::LimitsNormalizer;
 use crate::policy::params::ParamStore;
 use crate::policy::rng::Rng;
-use crate::policy::{ModelConfig, diffusion};
 use anyhow::{Context, bail};
-use candle_core::{DType, Device, Tensor};
+use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::PathBuf;
@@ -41,6 +42,9 @@ pub struct TrainJob {
     pub steps: Option<u64>,
     /// No progress bar or log lines on stderr.
     pub quiet: bool,
+    /// EfficientNet-Lite0 weights for image models (`None`: where scripts/setup-encoder.sh
+    /// installs them).
+    pub image_encoder: Option<PathBuf>,
 }
 
 /// Losses of one step.
@@ -114,17 +118,16 @@ pub fn train(job: &TrainJob, encoder: &LanguageEncoder) -> anyhow::Result<TrainS
     let table = instruction_table(encoder, &instructions)?;
     // 2. latents, statistics, the model
     let store = ParamStore::new(tcfg.seed);
-    let obs_encoder = ObservationEncoder::new(
-        &model_cfg.observation,
-        store.var_builder().pp("obs_encoder"),
-    )?;
-    let mut raw = Vec::with_capacity(chosen.len());
-    for &i in &chosen {
-        raw.push((
-            encode_episode(&ds, i, &obs_encoder, &model_cfg)?,
-            ds.actions(i)?,
-        ));
-    }
+    let pretrained = job
+        .image_encoder
+        .clone()
+        .unwrap_or_else(efficientnet::default_path);
+    let latents = encode_episodes(&ds, &chosen, &model_cfg, &store, &pretrained, job.quiet)?;
+    let raw: Vec<(Vec<f32>, Vec<f32>)> = latents
+        .into_iter()
+        .zip(&chosen)
+        .map(|(l, &i)| Ok((l, ds.actions(i)?)))
+        .collect::<anyhow::Result<_>>()?;
     let (d, a) = (model_cfg.observation.latent_dim(), model_cfg.action_dim);
     let (llo, lhi) = LimitsNormalizer::stats(raw.iter().flat_map(|(l, _)| l.chunks(d)), d);
     let (alo, ahi) = LimitsNormalizer::stats(raw.iter().flat_map(|(_, x)| x.chunks(a)), a);
@@ -195,6 +198,7 @@ pub fn train(job: &TrainJob, encoder: &LanguageEncoder) -> anyhow::Result<TrainS
     let mut main_opt = AdamW::new(
         store.vars_with_prefix(&[
             "skill_predictor.",
+            "language_mlp.",
             "vq.project_in.",
             "vq.project_out.",
             "unet.",
@@ -286,36 +290,70 @@ fn train_step(
         cfg.skill_predictor.context,
         rng,
     )?;
-    // 1. skills → codes (straight-through) → L_VQ + λ·L_diff
-    let z = model.skill_predictor.forward(&batch.skill, Some(rng))?;
-    let vq = model.vq.forward(&z, true, rng)?;
+    let (unet, inverse_dynamics, condition) = match &model.policy {
+        Policy::Flat(mlp) => {
+            // Flat BC: regress the (normalised) action from language + the current latent.
+            let pred = mlp.forward(&batch.skill)?;
+            let loss = (pred - &batch.window_actions)?.sqr()?.mean_all()?;
+            let l = loss.to_scalar::<f32>()? as f64;
+            if !l.is_finite() {
+                bail!("training diverged: action loss {l} (lower training.lr?)");
+            }
+            main_opt.step(&loss.backward()?, tcfg.grad_clip)?;
+            return Ok(StepLosses {
+                inverse: l,
+                ..Default::default()
+            });
+        }
+        Policy::Planner {
+            unet,
+            inverse_dynamics,
+            condition,
+        } => (unet, inverse_dynamics, condition),
+    };
+    // 1. the condition (skills → codes, straight-through, L_VQ; or the language MLP) → λ·L_diff
+    let (cond, commitment, vq) = match condition {
+        Condition::Skills { predictor, vq } => {
+            let z = predictor.forward(&batch.skill, Some(rng))?;
+            let q = vq.forward(&z, true, rng)?;
+            (
+                q.quantized.clone(),
+                Some(q.commitment_loss.clone()),
+                Some((vq, q)),
+            )
+        }
+        Condition::Language(mlp) => (mlp.forward(&batch.skill)?, None, None),
+    };
     let diff = diffusion::training_loss(
-        &model.unet,
+        unet,
         &model.schedule,
         &cfg.diffusion,
         &batch.plans,
-        &vq.quantized,
+        &cond,
         rng,
     )?;
-    let loss = (&vq.commitment_loss + (&diff * tcfg.diffusion_loss_weight)?)?;
-    let (l_diff, l_commit) = (
-        diff.to_scalar::<f32>()? as f64,
-        vq.commitment_loss.to_scalar::<f32>()? as f64,
-    );
+    let mut loss = (&diff * tcfg.diffusion_loss_weight)?;
+    let mut l_commit = 0.0;
+    if let Some(c) = &commitment {
+        loss = (loss + c)?;
+        l_commit = c.to_scalar::<f32>()? as f64;
+    }
+    let l_diff = diff.to_scalar::<f32>()? as f64;
     if !l_diff.is_finite() || !l_commit.is_finite() {
         bail!(
             "training diverged: diffusion loss {l_diff}, commitment loss {l_commit} (lower training.lr?)"
         );
     }
     main_opt.step(&loss.backward()?, tcfg.grad_clip)?;
-    model.vq.ema_update(&vq.codes_in, &vq.indices, rng)?;
+    let mut codes = Vec::new();
+    if let Some((vq, q)) = &vq {
+        vq.ema_update(&q.codes_in, &q.indices, rng)?;
+        codes = q.indices.clone();
+    }
     // 2. inverse dynamics on ground-truth transitions
-    let pred = model
-        .inverse_dynamics
-        .forward(&batch.inv_s, &batch.inv_next)?;
+    let pred = inverse_dynamics.forward(&batch.inv_s, &batch.inv_next)?;
     let inv = (pred - &batch.inv_actions)?.sqr()?.mean_all()?;
     inv_opt.step(&inv.backward()?, 0.0)?;
-    let mut codes = vq.indices.clone();
     codes.sort_unstable();
     codes.dedup();
     Ok(StepLosses {
@@ -363,35 +401,5 @@ fn instruction_table(
     Ok(InstructionTable {
         tokens: Tensor::stack(&tokens, 0)?,
         mask: Tensor::from_vec(mask, (embs.len(), l), &Device::Cpu)?,
-    })
-}
-
-/// Raw latents `T × D` of episode `i` (images go through the frozen encoder in chunks).
-fn encode_episode(
-    ds: &Dataset,
-    i: usize,
-    enc: &ObservationEncoder,
-    cfg: &ModelConfig,
-) -> anyhow::Result<Vec<f32>> {
-    let t = ds.manifest.episodes[i].length;
-    Ok(match ds.observations(i)? {
-        Observations::State(v) => v,
-        Observations::Image(bytes) => {
-            let shape = cfg.observation.shape();
-            let frame = shape.iter().product::<usize>();
-            let mut out = Vec::new();
-            for chunk in bytes.chunks(frame * 64) {
-                let n = chunk.len() / frame;
-                let x = Tensor::from_vec(chunk.to_vec(), (n, shape[0], shape[1], 3), &Device::Cpu)?;
-                out.extend(
-                    enc.encode(&ObservationBatch::Image(x))?
-                        .to_dtype(DType::F32)?
-                        .flatten_all()?
-                        .to_vec1::<f32>()?,
-                );
-            }
-            debug_assert_eq!(out.len(), t * cfg.observation.latent_dim());
-            out
-        }
     })
 }

@@ -31,6 +31,7 @@ pub fn train_left_right(
         resume: false,
         steps: None,
         quiet: true,
+        image_encoder: None,
     };
     let summary = train(&job, &encoder()).expect("training");
     eprintln!(

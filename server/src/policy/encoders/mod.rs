@@ -2,15 +2,22 @@
 //!
 //! `state`: the environment's state vector; the latent is the state itself (normalised by the
 //! model's normaliser), so no learned encoder can collapse the latent space.
-//! `image`: uint8 HWC RGB → the LOReL CNN → a 128-d feature (frozen at planning time).
+//! `image`: uint8 HWC RGB → a frozen visual encoder → a `latent_dim` feature. The default is the
+//! ImageNet-pretrained EfficientNet-Lite0 followed by a PCA projection fitted on the training
+//! frames (`efficientnet_lite0`); `lorel_cnn` is the LOReL CNN with frozen random weights, a
+//! random-feature baseline (docs/images.md).
 
-pub mod image;
+pub mod efficientnet;
+pub mod lorel_cnn;
+pub mod projection;
 
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
-pub use image::{LorelCnn, LorelCnnConfig};
+pub use efficientnet::EfficientNetLite0;
+pub use lorel_cnn::LorelCnn;
+pub use projection::{Projection, fit_pca};
 
 /// What the policy observes, and how it is encoded.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -21,14 +28,64 @@ pub enum ObservationConfig {
         /// Length of the state vector.
         dim: usize,
     },
-    /// An RGB image encoded by the LOReL CNN.
-    Image(LorelCnnConfig),
+    /// An RGB image and its encoder.
+    Image(ImageConfig),
 }
 
 impl Default for ObservationConfig {
     /// The paper's LOReL setting: 64×64 images.
     fn default() -> Self {
-        Self::Image(LorelCnnConfig::default())
+        Self::Image(ImageConfig::default())
+    }
+}
+
+/// Image observations: size, latent size, encoder.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ImageConfig {
+    /// Image height in pixels.
+    pub height: usize,
+    /// Image width in pixels.
+    pub width: usize,
+    /// Size of the latent the planner diffuses.
+    pub latent_dim: usize,
+    /// Which frozen network encodes the image.
+    pub encoder: ImageEncoderConfig,
+}
+
+impl Default for ImageConfig {
+    fn default() -> Self {
+        Self {
+            height: 64,
+            width: 64,
+            latent_dim: 64,
+            encoder: ImageEncoderConfig::EfficientnetLite0 { blocks: 11 },
+        }
+    }
+}
+
+/// The frozen image network.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum ImageEncoderConfig {
+    /// ImageNet-pretrained EfficientNet-Lite0, its first `blocks` blocks, then PCA to `latent_dim`.
+    EfficientnetLite0 {
+        /// MBConv blocks to run (1..=16; 11 stops at stride 16).
+        blocks: usize,
+    },
+    /// The LOReL CNN, random weights from the seed, frozen.
+    LorelCnn,
+}
+
+impl ImageEncoderConfig {
+    /// Short name, as `PolicyInfo` and model cards report it.
+    pub fn name(&self) -> String {
+        match self {
+            Self::EfficientnetLite0 { blocks } => {
+                format!("efficientnet_lite0[{blocks} blocks]+pca")
+            }
+            Self::LorelCnn => "lorel_cnn(random, frozen)".into(),
+        }
     }
 }
 
@@ -75,16 +132,30 @@ pub enum ObservationEncoder {
         /// Length of the state vector.
         dim: usize,
     },
+    /// Pretrained EfficientNet features projected by PCA.
+    EfficientNet(EfficientNetLite0, Projection),
     /// The LOReL CNN.
-    Image(LorelCnn),
+    LorelCnn(LorelCnn),
 }
 
 impl ObservationEncoder {
-    /// Builds the encoder (weights under `obs_encoder` for images).
+    /// Builds the encoder (weights under `obs_encoder`: `backbone.*` and `projection.*` for
+    /// EfficientNet, which the trainer fills from the pretrained file and the PCA first).
     pub fn new(cfg: &ObservationConfig, vb: VarBuilder) -> Result<Self> {
         Ok(match cfg {
             ObservationConfig::State { dim } => Self::State { dim: *dim },
-            ObservationConfig::Image(c) => Self::Image(LorelCnn::new(c, vb)?),
+            ObservationConfig::Image(c) => match c.encoder {
+                ImageEncoderConfig::EfficientnetLite0 { blocks } => {
+                    let (h, w, ch) = efficientnet::feature_shape(c.height, c.width, blocks);
+                    Self::EfficientNet(
+                        EfficientNetLite0::new(blocks, vb.pp("backbone"))?,
+                        Projection::new(h * w * ch, c.latent_dim, vb.pp("projection"))?,
+                    )
+                }
+                ImageEncoderConfig::LorelCnn => {
+                    Self::LorelCnn(LorelCnn::new(c.height, c.width, c.latent_dim, vb)?)
+                }
+            },
         })
     }
 
@@ -97,7 +168,10 @@ impl ObservationEncoder {
                 }
                 Ok(x.clone())
             }
-            (Self::Image(cnn), ObservationBatch::Image(x)) => cnn.forward_u8(x),
+            (Self::EfficientNet(net, proj), ObservationBatch::Image(x)) => {
+                proj.forward(&net.forward_u8(x)?)
+            }
+            (Self::LorelCnn(cnn), ObservationBatch::Image(x)) => cnn.forward_u8(x),
             _ => candle_core::bail!("observation kind does not match the model's encoder"),
         }
     }

@@ -3,32 +3,12 @@
 //! `(B, H, W, 3)` u8 → /255 → `(B, 3, H, W)` → 8 × [Conv2d k4 p1, ReLU] with strides
 //! 2,1,2,1,2,1,2,1 and channels 32,32,64,64,128,128,256,256 → flatten → MLP 512×4 (ReLU) → 128.
 //! At 64×64 the spatial size goes 64→32→31→15→14→7→6→3→2, so the flatten is 1024.
+//!
+//! Here it is the `lorel_cnn` image encoder: randomly initialised from the seed and frozen, a
+//! random-feature baseline for the pretrained EfficientNet (docs/images.md).
 
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder};
-use serde::{Deserialize, Serialize};
-
-/// LOReL CNN settings.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct LorelCnnConfig {
-    /// Image height in pixels.
-    pub height: usize,
-    /// Image width in pixels.
-    pub width: usize,
-    /// Output feature size.
-    pub latent_dim: usize,
-}
-
-impl Default for LorelCnnConfig {
-    fn default() -> Self {
-        Self {
-            height: 64,
-            width: 64,
-            latent_dim: 128,
-        }
-    }
-}
 
 const CHANNELS: [usize; 8] = [32, 32, 64, 64, 128, 128, 256, 256];
 const STRIDES: [usize; 8] = [2, 1, 2, 1, 2, 1, 2, 1];
@@ -41,9 +21,9 @@ pub struct LorelCnn {
 }
 
 impl LorelCnn {
-    /// Builds the CNN for `cfg.height × cfg.width` images.
-    pub fn new(cfg: &LorelCnnConfig, vb: VarBuilder) -> Result<Self> {
-        let (mut h, mut w, mut c_in) = (cfg.height, cfg.width, 3);
+    /// Builds the CNN for `height × width` images and `latent_dim` outputs.
+    pub fn new(height: usize, width: usize, latent_dim: usize, vb: VarBuilder) -> Result<Self> {
+        let (mut h, mut w, mut c_in) = (height, width, 3);
         let mut convs = Vec::new();
         for (i, (&c, &s)) in CHANNELS.iter().zip(&STRIDES).enumerate() {
             let conv_cfg = Conv2dConfig {
@@ -59,15 +39,11 @@ impl LorelCnn {
                 vb.pp(format!("convs.{i}")),
             )?);
             if h + 2 < 4 || w + 2 < 4 {
-                candle_core::bail!(
-                    "image encoder: {}x{} images are too small",
-                    cfg.height,
-                    cfg.width
-                );
+                candle_core::bail!("image encoder: {}x{} images are too small", height, width);
             }
             (h, w, c_in) = ((h + 2 - 4) / s + 1, (w + 2 - 4) / s + 1, c);
         }
-        let dims = [c_in * h * w, 512, 512, 512, 512, cfg.latent_dim];
+        let dims = [c_in * h * w, 512, 512, 512, 512, latent_dim];
         let mlp = dims
             .windows(2)
             .enumerate()
@@ -111,7 +87,7 @@ mod tests {
     #[test]
     fn encodes_64x64_to_128() -> Result<()> {
         let store = ParamStore::new(0);
-        let cnn = LorelCnn::new(&LorelCnnConfig::default(), store.var_builder())?;
+        let cnn = LorelCnn::new(64, 64, 128, store.var_builder())?;
         let img = Tensor::zeros((2, 64, 64, 3), DType::U8, &candle_core::Device::Cpu)?;
         assert_eq!(cnn.forward_u8(&img)?.dims(), &[2, 128]);
         Ok(())
