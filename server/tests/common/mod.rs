@@ -21,6 +21,11 @@ pub fn train_left_right(
 ) -> PathBuf {
     let data = dir.join(format!("{name}-data"));
     write_left_right(&data, per_side, len);
+    train_on(dir, name, config, data)
+}
+
+/// Trains `config` (JSON) on the dataset in `data` into `dir/name`; returns the checkpoint.
+pub fn train_on(dir: &Path, name: &str, config: &str, data: PathBuf) -> PathBuf {
     let cfg = dir.join(format!("{name}-config.json"));
     std::fs::write(&cfg, config).unwrap();
     let out = dir.join(name);

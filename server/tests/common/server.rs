@@ -18,10 +18,15 @@ pub struct Server {
 
 impl Server {
     pub async fn start(edit: impl FnOnce(&mut ServeConfig)) -> Self {
-        let mut cfg = ServeConfig::new(
-            super::trained().1.clone(),
-            skilldiffuser::policy::language::default_dir(),
-        );
+        Self::start_with(super::trained().1.clone(), edit).await
+    }
+
+    /// A server for the checkpoint in `checkpoint`.
+    pub async fn start_with(
+        checkpoint: std::path::PathBuf,
+        edit: impl FnOnce(&mut ServeConfig),
+    ) -> Self {
+        let mut cfg = ServeConfig::new(checkpoint, skilldiffuser::policy::language::default_dir());
         edit(&mut cfg);
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let ml = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
