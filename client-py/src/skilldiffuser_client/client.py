@@ -34,6 +34,10 @@ class PolicyInfo:
     num_skills: int
     training_instructions: list[str]
     raw: pb.PolicyInfo = field(repr=False)
+    #: ``skill_diffuser``, or a baseline: ``lang_diffuser`` / ``flat_bc`` (``num_skills`` 0).
+    planner: str = "skill_diffuser"
+    #: The frozen image encoder (``""`` for state models).
+    observation_encoder: str = ""
 
 
 @dataclass(frozen=True)
@@ -195,6 +199,8 @@ class PolicyClient:
             num_skills=r.num_skills,
             training_instructions=list(r.training_instructions),
             raw=r,
+            planner=r.planner or "skill_diffuser",
+            observation_encoder=r.observation.encoder,
         )
 
     def episode(self, instruction: str, seed: int | None = None, *, stream: bool = False,

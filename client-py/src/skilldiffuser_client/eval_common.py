@@ -57,7 +57,8 @@ def server_json(info: PolicyInfo, address: str) -> dict:
     return dict(address=address, model_id=info.model_id, checkpoint_sha256=info.checkpoint_sha256,
                 server_version=info.raw.server_version, observation_kind=info.observation_kind,
                 observation_shape=list(info.observation_shape), horizon=info.horizon,
-                replan_every=info.replan_every, num_skills=info.num_skills,
+                replan_every=info.replan_every, num_skills=info.num_skills, planner=info.planner,
+                observation_encoder=info.observation_encoder,
                 default_sampler=str(info.raw.default_sampler).replace("\n", " ").strip(),
                 weights=info.raw.weights, training_instructions=info.training_instructions)
 

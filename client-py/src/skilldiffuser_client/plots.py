@@ -53,7 +53,8 @@ def skill_word_matrix(records: Iterable[Mapping], num_skills: int | None = None)
     word w, normalised to sum to 1 (all zeros if those episodes never replanned). Rows are skills
     ``0 .. K-1`` with K the larger of ``num_skills`` and the highest index seen + 1.
 
-    Returns ``{"words", "skills", "counts", "frequency"}`` (lists, JSON-ready).
+    Returns ``{"words", "skills", "counts", "frequency", "codes_used"}`` (JSON-ready;
+    ``codes_used`` is the number of skills chosen at least once — the paper's "11 of 20").
     """
     records = list(records)
     words: list[str] = []
@@ -71,7 +72,8 @@ def skill_word_matrix(records: Iterable[Mapping], num_skills: int | None = None)
             counts[int(k), cols] += 1
     totals = counts.sum(axis=0, keepdims=True)
     freq = np.divide(counts, totals, out=np.zeros(counts.shape, dtype=np.float64), where=totals > 0)
-    return dict(words=words, skills=list(range(k_rows)), counts=counts.tolist(), frequency=freq.tolist())
+    return dict(words=words, skills=list(range(k_rows)), counts=counts.tolist(), frequency=freq.tolist(),
+                codes_used=int((counts.sum(axis=1) > 0).sum()))
 
 
 def success_bar_chart(results: Mapping, path: str | pathlib.Path, title: str | None = None) -> pathlib.Path:
@@ -152,7 +154,8 @@ def skill_heatmap(records: Iterable[Mapping], path: str | pathlib.Path,
     ax.set_xlabel("instruction word")
     ax.set_ylabel("skill index")
     n_rep = sum(len(r["skills"]) for r in records)
-    ax.set_title(f"Skills chosen per instruction word ({n_rep} replans)")
+    ax.set_title(f"Skills chosen per instruction word ({n_rep} replans; "
+                 f"{m['codes_used']} of {len(skills)} codes used)")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, format="png", dpi=120)

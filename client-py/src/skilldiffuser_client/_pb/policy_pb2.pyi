@@ -164,14 +164,16 @@ class PlanResponse(_message.Message):
     def __init__(self, episode_id: _Optional[str] = ..., action: _Optional[_Iterable[float]] = ..., skill: _Optional[_Union[Skill, _Mapping]] = ..., planned_latents: _Optional[_Union[Tensor, _Mapping]] = ..., step: _Optional[int] = ..., model_id: _Optional[str] = ..., checkpoint_sha256: _Optional[str] = ..., seed: _Optional[int] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ...) -> None: ...
 
 class ObservationSpec(_message.Message):
-    __slots__ = ("kind", "shape", "dtype")
+    __slots__ = ("kind", "shape", "dtype", "encoder")
     KIND_FIELD_NUMBER: _ClassVar[int]
     SHAPE_FIELD_NUMBER: _ClassVar[int]
     DTYPE_FIELD_NUMBER: _ClassVar[int]
+    ENCODER_FIELD_NUMBER: _ClassVar[int]
     kind: str
     shape: _containers.RepeatedScalarFieldContainer[int]
     dtype: str
-    def __init__(self, kind: _Optional[str] = ..., shape: _Optional[_Iterable[int]] = ..., dtype: _Optional[str] = ...) -> None: ...
+    encoder: str
+    def __init__(self, kind: _Optional[str] = ..., shape: _Optional[_Iterable[int]] = ..., dtype: _Optional[str] = ..., encoder: _Optional[str] = ...) -> None: ...
 
 class ActionSpec(_message.Message):
     __slots__ = ("dim", "low", "high")
@@ -202,7 +204,7 @@ class Limits(_message.Message):
     def __init__(self, max_episodes: _Optional[int] = ..., episode_idle_ttl_ms: _Optional[int] = ..., max_instruction_bytes: _Optional[int] = ..., max_instruction_tokens: _Optional[int] = ..., max_batch_size: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., max_in_flight: _Optional[int] = ...) -> None: ...
 
 class PolicyInfo(_message.Message):
-    __slots__ = ("model_id", "checkpoint_sha256", "server_version", "observation", "action", "horizon", "replan_every", "num_skills", "diffusion_steps", "default_sampler", "guidance_weight", "language_encoder", "training_instructions", "limits", "weights")
+    __slots__ = ("model_id", "checkpoint_sha256", "server_version", "observation", "action", "horizon", "replan_every", "num_skills", "diffusion_steps", "default_sampler", "guidance_weight", "language_encoder", "training_instructions", "limits", "weights", "planner")
     MODEL_ID_FIELD_NUMBER: _ClassVar[int]
     CHECKPOINT_SHA256_FIELD_NUMBER: _ClassVar[int]
     SERVER_VERSION_FIELD_NUMBER: _ClassVar[int]
@@ -218,6 +220,7 @@ class PolicyInfo(_message.Message):
     TRAINING_INSTRUCTIONS_FIELD_NUMBER: _ClassVar[int]
     LIMITS_FIELD_NUMBER: _ClassVar[int]
     WEIGHTS_FIELD_NUMBER: _ClassVar[int]
+    PLANNER_FIELD_NUMBER: _ClassVar[int]
     model_id: str
     checkpoint_sha256: str
     server_version: str
@@ -233,4 +236,5 @@ class PolicyInfo(_message.Message):
     training_instructions: _containers.RepeatedScalarFieldContainer[str]
     limits: Limits
     weights: str
-    def __init__(self, model_id: _Optional[str] = ..., checkpoint_sha256: _Optional[str] = ..., server_version: _Optional[str] = ..., observation: _Optional[_Union[ObservationSpec, _Mapping]] = ..., action: _Optional[_Union[ActionSpec, _Mapping]] = ..., horizon: _Optional[int] = ..., replan_every: _Optional[int] = ..., num_skills: _Optional[int] = ..., diffusion_steps: _Optional[int] = ..., default_sampler: _Optional[_Union[Sampler, _Mapping]] = ..., guidance_weight: _Optional[float] = ..., language_encoder: _Optional[str] = ..., training_instructions: _Optional[_Iterable[str]] = ..., limits: _Optional[_Union[Limits, _Mapping]] = ..., weights: _Optional[str] = ...) -> None: ...
+    planner: str
+    def __init__(self, model_id: _Optional[str] = ..., checkpoint_sha256: _Optional[str] = ..., server_version: _Optional[str] = ..., observation: _Optional[_Union[ObservationSpec, _Mapping]] = ..., action: _Optional[_Union[ActionSpec, _Mapping]] = ..., horizon: _Optional[int] = ..., replan_every: _Optional[int] = ..., num_skills: _Optional[int] = ..., diffusion_steps: _Optional[int] = ..., default_sampler: _Optional[_Union[Sampler, _Mapping]] = ..., guidance_weight: _Optional[float] = ..., language_encoder: _Optional[str] = ..., training_instructions: _Optional[_Iterable[str]] = ..., limits: _Optional[_Union[Limits, _Mapping]] = ..., weights: _Optional[str] = ..., planner: _Optional[str] = ...) -> None: ...
