@@ -22,16 +22,6 @@ PLANNERS = ("skill_diffuser", "lang_diffuser", "flat_bc")
 ENCODER = "efficientnet_lite0[11 blocks]+pca"  # the default image encoder
 
 
-def _xfail_flat_bc(request, planner: str) -> None:
-    """The server's flat_bc replies claim ``planned_latents`` of shape (horizon, latent_dim) but hold
-    the one current latent (server/src/serve/convert.rs ``plan_response``), so ``Episode.plan``
-    cannot reshape them. Strict: this fails once the server is fixed, to drop the mark."""
-    if planner == "flat_bc":
-        request.applymarker(pytest.mark.xfail(
-            raises=ValueError, strict=True,
-            reason="server bug: flat_bc planned_latents shape [horizon, D] for D values"))
-
-
 @pytest.fixture(scope="module")
 def image_data(tmp_path_factory):
     """2 scripted-expert episodes of each task, rendered as 32×32 RGB frames."""
@@ -84,10 +74,9 @@ def test_info(image_model):
     assert sorted(info.training_instructions) == sorted(MT10_INSTRUCTIONS[t] for t in TASKS)
 
 
-def test_evaluate(image_model, eval_benchmark, tmp_path, request):
+def test_evaluate(image_model, eval_benchmark, tmp_path):
     address, cfg = image_model
     planner = cfg["model"]["planner"]
-    _xfail_flat_bc(request, planner)
     results = evaluate_mt10(EvalConfig(server=address, episodes=1, seeds=(0,), tasks=TASKS, workers=1,
                                        max_steps=15, out=tmp_path))
     r = json.loads((tmp_path / "results.json").read_text())
@@ -112,11 +101,10 @@ def test_evaluate(image_model, eval_benchmark, tmp_path, request):
         assert not (tmp_path / "skills.png").exists()
 
 
-def test_refuses_other_observations(image_model, request):
+def test_refuses_other_observations(image_model):
     """A state vector and a wrong-size image are INVALID_ARGUMENT; the episode goes on, and only the
     valid steps count."""
     address, cfg = image_model
-    _xfail_flat_bc(request, cfg["model"]["planner"])
     frame = np.random.default_rng(0).integers(0, 256, (SIZE, SIZE, 3), dtype=np.uint8)
     bad = [  # (observation, what the error says)
         (np.zeros(39, np.float32), "this model takes image observations"),

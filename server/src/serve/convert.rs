@@ -191,7 +191,11 @@ pub fn plan_response(
             replanned: o.replanned,
         }),
         planned_latents: Some(pb::Tensor {
-            shape: vec![cfg.horizon as u32, cfg.observation.latent_dim() as u32],
+            // H rows for the planners, 1 (the current latent) for flat_bc.
+            shape: vec![
+                (o.plan.len() / cfg.observation.latent_dim()) as u32,
+                cfg.observation.latent_dim() as u32,
+            ],
             data: o.plan.clone(),
         }),
         step: o.episode.step - 1,

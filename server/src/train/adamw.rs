@@ -78,7 +78,9 @@ impl AdamW {
         );
         for (i, (_, var)) in self.vars.iter().enumerate() {
             let Some(g) = grads.get(var) else { continue };
-            let g = (g * scale)?;
+            // Detached: a gradient still records the ops that made it (from the forward
+            // activations), and the moments would otherwise chain every step's graph together.
+            let g = (g.detach() * scale)?;
             self.m[i] = ((&self.m[i] * p.beta1)? + (&g * (1.0 - p.beta1))?)?;
             self.v[i] = ((&self.v[i] * p.beta2)? + (g.sqr()? * (1.0 - p.beta2))?)?;
             let update = ((&self.m[i] / bc1)? / ((&self.v[i] / bc2)?.sqrt()? + p.eps)?)?;

@@ -222,6 +222,21 @@ impl Dataset {
         })
     }
 
+    /// Episode `i`'s simulator states `T' × S` (a training-only extra the image collectors
+    /// store; `T'` is `T` or `T + 1`), or `None` if the dataset has none.
+    pub fn states(&self, i: usize) -> anyhow::Result<Option<(Vec<f32>, usize)>> {
+        let Ok(t) = self.tensor(i, "states") else {
+            return Ok(None);
+        };
+        anyhow::ensure!(
+            t.dtype() == safetensors::Dtype::F32 && t.shape().len() == 2,
+            "episodes[{i}]: states must be float32 (T, S), got {:?} {:?}",
+            t.dtype(),
+            t.shape()
+        );
+        Ok(Some((f32s(t.data()), t.shape()[1])))
+    }
+
     /// Episode `i`'s actions, `T × A`.
     pub fn actions(&self, i: usize) -> anyhow::Result<Vec<f32>> {
         Ok(f32s(self.tensor(i, "actions")?.data()))

@@ -3,9 +3,11 @@
 //!
 //! For `efficientnet_lite0` this is also where the encoder's weights enter the parameter store:
 //! the pretrained backbone from its file (`obs_encoder.backbone.*`, so the checkpoint carries
-//! them) and the PCA projection fitted on these very features (`obs_encoder.projection.*`).
+//! them) and the PCA projection fitted on these very features (`obs_encoder.projection.*`); for
+//! `lorel_cnn` the CNN is first trained on the demonstrations (`encoder_pretrain.rs`).
 
 use super::dataset::{Dataset, Observations};
+use super::encoder_pretrain::pretrain_cnn;
 use crate::policy::ModelConfig;
 use crate::policy::encoders::{
     EfficientNetLite0, ImageEncoderConfig, ObservationBatch, ObservationConfig, ObservationEncoder,
@@ -29,6 +31,7 @@ pub fn encode_episodes(
     cfg: &ModelConfig,
     store: &ParamStore,
     pretrained: &Path,
+    seed: u64,
     quiet: bool,
 ) -> anyhow::Result<Vec<Vec<f32>>> {
     let img = match &cfg.observation {
@@ -45,7 +48,10 @@ pub fn encode_episodes(
     };
     let vb = store.var_builder().pp("obs_encoder");
     match img.encoder {
-        ImageEncoderConfig::LorelCnn => {
+        ImageEncoderConfig::LorelCnn { pretrain_steps } => {
+            if pretrain_steps > 0 {
+                pretrain_cnn(ds, chosen, img, pretrain_steps, store, seed, quiet)?;
+            }
             let enc = ObservationEncoder::new(&cfg.observation, vb)?;
             encode_all(ds, chosen, cfg, quiet, |x| {
                 Ok(enc.encode(&ObservationBatch::Image(x))?)

@@ -4,6 +4,7 @@ pub mod adamw;
 pub mod batches;
 pub mod config;
 pub mod dataset;
+mod encoder_pretrain;
 mod latents;
 mod progress;
 mod snapshot;

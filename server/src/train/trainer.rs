@@ -122,7 +122,15 @@ pub fn train(job: &TrainJob, encoder: &LanguageEncoder) -> anyhow::Result<TrainS
         .image_encoder
         .clone()
         .unwrap_or_else(efficientnet::default_path);
-    let latents = encode_episodes(&ds, &chosen, &model_cfg, &store, &pretrained, job.quiet)?;
+    let latents = encode_episodes(
+        &ds,
+        &chosen,
+        &model_cfg,
+        &store,
+        &pretrained,
+        tcfg.seed,
+        job.quiet,
+    )?;
     let raw: Vec<(Vec<f32>, Vec<f32>)> = latents
         .into_iter()
         .zip(&chosen)

@@ -73,8 +73,17 @@ pub enum ImageEncoderConfig {
         /// MBConv blocks to run (1..=16; 11 stops at stride 16).
         blocks: usize,
     },
-    /// The LOReL CNN, random weights from the seed, frozen.
-    LorelCnn,
+    /// The LOReL CNN: trained for `pretrain_steps` on the demonstrations before the planner
+    /// (simulator state + action targets; 0: left at its random initialisation), then frozen.
+    LorelCnn {
+        /// Encoder training steps before the planner's.
+        #[serde(default = "default_pretrain_steps")]
+        pretrain_steps: u64,
+    },
+}
+
+fn default_pretrain_steps() -> u64 {
+    600
 }
 
 impl ImageEncoderConfig {
@@ -84,7 +93,10 @@ impl ImageEncoderConfig {
             Self::EfficientnetLite0 { blocks } => {
                 format!("efficientnet_lite0[{blocks} blocks]+pca")
             }
-            Self::LorelCnn => "lorel_cnn(random, frozen)".into(),
+            Self::LorelCnn { pretrain_steps: 0 } => "lorel_cnn(random, frozen)".into(),
+            Self::LorelCnn { pretrain_steps } => {
+                format!("lorel_cnn(trained {pretrain_steps} steps, frozen)")
+            }
         }
     }
 }
@@ -152,7 +164,7 @@ impl ObservationEncoder {
                         Projection::new(h * w * ch, c.latent_dim, vb.pp("projection"))?,
                     )
                 }
-                ImageEncoderConfig::LorelCnn => {
+                ImageEncoderConfig::LorelCnn { .. } => {
                     Self::LorelCnn(LorelCnn::new(c.height, c.width, c.latent_dim, vb)?)
                 }
             },
