@@ -73,15 +73,16 @@ pub fn encode_episodes(
                 .flatten()
                 .copied()
                 .collect();
-            let (mean, weight) = fit_pca(&rows, f, img.latent_dim, 0)?;
+            let (mean, weight, kept) = fit_pca(&rows, f, img.latent_dim, 0)?;
             store.insert("obs_encoder.projection.mean", &mean)?;
             store.insert("obs_encoder.projection.weight", &weight)?;
             if !quiet {
                 eprintln!(
-                    "PCA {f} → {} on {} frames in {:.1} s",
+                    "PCA {f} → {} on {} frames in {:.1} s: {:.1}% of the variance kept",
                     img.latent_dim,
                     rows.len() / f,
-                    t0.elapsed().as_secs_f64()
+                    t0.elapsed().as_secs_f64(),
+                    100.0 * kept
                 );
             }
             let ObservationEncoder::EfficientNet(_, proj) =

@@ -31,9 +31,10 @@ impl Projection {
     }
 }
 
-/// Mean `(F)` and the top-`d` principal directions `(F, d)` (unit columns, by decreasing
-/// variance) of `rows` (`n × f`, row-major), by orthogonal iteration on the covariance.
-pub fn fit_pca(rows: &[f32], f: usize, d: usize, seed: u64) -> Result<(Tensor, Tensor)> {
+/// Mean `(F)`, the top-`d` principal directions `(F, d)` (unit columns, by decreasing variance)
+/// of `rows` (`n × f`, row-major), by orthogonal iteration on the covariance, and the share of
+/// the total variance they keep.
+pub fn fit_pca(rows: &[f32], f: usize, d: usize, seed: u64) -> Result<(Tensor, Tensor, f64)> {
     let n = rows.len() / f;
     if n < 2 || d > f {
         candle_core::bail!("PCA needs ≥ 2 rows and d ≤ {f} (have {n} rows, d = {d})");
@@ -50,7 +51,14 @@ pub fn fit_pca(rows: &[f32], f: usize, d: usize, seed: u64) -> Result<(Tensor, T
     for _ in 0..150 {
         q = orthonormal_columns(cov.matmul(&q)?)?;
     }
-    Ok((mean, q))
+    let kept = q.t()?.matmul(&cov)?.matmul(&q)?;
+    let kept = (0..d)
+        .map(|i| kept.get(i)?.get(i)?.to_scalar::<f32>())
+        .sum::<Result<f32>>()? as f64;
+    let total = (0..f)
+        .map(|i| cov.get(i)?.get(i)?.to_scalar::<f32>())
+        .sum::<Result<f32>>()? as f64;
+    Ok((mean, q, kept / total.max(1e-30)))
 }
 
 /// Modified Gram–Schmidt on the columns of `(f, d)`.
@@ -98,7 +106,11 @@ mod tests {
                 [a as f32, b as f32, c as f32]
             })
             .collect();
-        let (_, w) = fit_pca(&rows, 3, 2, 0)?;
+        let (_, w, kept) = fit_pca(&rows, 3, 2, 0)?;
+        assert!(
+            kept > 0.99,
+            "two of three axes keep ~99.9% of the variance: {kept}"
+        );
         let w = w.to_vec2::<f32>()?;
         assert!(w[1][0].abs() > 0.99, "first component is y: {w:?}");
         assert!(w[2][1].abs() > 0.99, "second component is z: {w:?}");
