@@ -9,13 +9,16 @@
 //! replan share one skill-predictor call and one sampling call; each draws its noise from its own
 //! seeded stream, so a batch gives the same plans as its episodes run one by one.
 
-use super::diffusion::{self, Sampler};
+mod low_level;
+
+use super::diffusion::Sampler;
 use super::encoders::ObservationBatch;
 use super::language::InstructionEmbedding;
-use super::model::{Condition, Policy, SkillDiffuser};
+use super::model::{Policy, SkillDiffuser};
 use super::rng::Rng;
 use super::skill_predictor::SkillInputs;
 use candle_core::{DType, Device, Result, Tensor};
+use low_level::LowLevel;
 use std::collections::VecDeque;
 use std::sync::Arc;
 use std::time::Instant;
@@ -160,7 +163,7 @@ fn observation_batch(inputs: &[StepInput]) -> Result<ObservationBatch> {
 }
 
 /// Skill-predictor inputs for the episodes in `which`, language padded to the longest.
-fn skill_inputs(
+pub(super) fn skill_inputs(
     model: &SkillDiffuser,
     states: &[EpisodeState],
     insts: &[&InstructionEmbedding],
@@ -309,118 +312,6 @@ pub fn plan_step(
         })
         .collect();
     Ok((outputs, times))
-}
-
-/// The planner's low level for one batch: condition, plans, closed-loop actions.
-struct LowLevel<'a> {
-    condition: &'a Condition,
-    unet: &'a super::unet1d::TemporalUnet,
-    inverse_dynamics: &'a super::inverse_dynamics::InverseDynamics,
-}
-
-impl LowLevel<'_> {
-    /// Replans the episodes in `replan` (skills, then plans), then acts for every episode:
-    /// normalised actions, one row per episode.
-    #[allow(clippy::too_many_arguments)]
-    fn plan_and_act(
-        &self,
-        model: &SkillDiffuser,
-        sampler: Sampler,
-        inputs: &[StepInput],
-        states: &mut [EpisodeState],
-        latents: &[Vec<f32>],
-        replan: &[usize],
-        times: &mut StageTimes,
-    ) -> Result<Vec<Vec<f32>>> {
-        let (h, d) = (model.cfg.horizon, model.cfg.observation.latent_dim());
-        let dev = Device::Cpu;
-        if !replan.is_empty() {
-            let t1 = Instant::now();
-            let sub: Vec<EpisodeState> = replan.iter().map(|&i| states[i].clone()).collect();
-            let insts: Vec<&InstructionEmbedding> = replan
-                .iter()
-                .map(|&i| inputs[i].instruction.as_ref())
-                .collect();
-            let si = skill_inputs(model, &sub, &insts)?;
-            let (condition, codes) = match self.condition {
-                Condition::Skills { predictor, vq } => {
-                    let z = predictor.forward(&si, None)?;
-                    let mut scratch = Rng::new(0); // unused: no k-means or dropout outside training
-                    let q = vq.forward(&z, false, &mut scratch)?;
-                    (q.quantized, q.indices)
-                }
-                Condition::Language(mlp) => (mlp.forward(&si)?, vec![0; replan.len()]),
-            };
-            times.skill_ns = t1.elapsed().as_nanos() as u64;
-            let t2 = Instant::now();
-            // Plans are displacements from the current latent: index 0 is inpainted with zero.
-            let cur = Tensor::zeros((replan.len(), d), DType::F32, &dev)?;
-            let mut rngs: Vec<Rng> = replan.iter().map(|&i| states[i].rng.clone()).collect();
-            let plans = {
-                let mut refs: Vec<&mut Rng> = rngs.iter_mut().collect();
-                diffusion::sample(
-                    diffusion::Denoiser {
-                        unet: self.unet,
-                        schedule: &model.schedule,
-                        cfg: &model.cfg.diffusion,
-                    },
-                    sampler,
-                    &condition,
-                    &cur,
-                    h,
-                    &mut refs,
-                )?
-            };
-            let plans = plans.to_vec3::<f32>()?;
-            for (j, &i) in replan.iter().enumerate() {
-                let s = &mut states[i];
-                s.rng = rngs[j].clone();
-                let absolute = plans[j]
-                    .iter()
-                    .flat_map(|delta| {
-                        let delta = model.delta_norm.unnormalize_vec(delta);
-                        latents[i]
-                            .iter()
-                            .zip(delta)
-                            .map(|(z, dz)| z + dz)
-                            .collect::<Vec<_>>()
-                    })
-                    .collect();
-                s.plan = Some(Plan {
-                    latents: absolute,
-                    made_at: s.step,
-                    skill: codes[j],
-                });
-            }
-            times.denoise_ns = t2.elapsed().as_nanos() as u64;
-        }
-        // 3. act closed-loop: Ψ(observed s_t, normalised displacement to the next planned latent)
-        let t3 = Instant::now();
-        let mut next = Vec::with_capacity(states.len() * d);
-        for (s, z) in states.iter().zip(latents) {
-            let p = s
-                .plan
-                .as_ref()
-                .expect("every episode has a plan after step 2: this is a bug");
-            let k = ((s.step - p.made_at) as usize + 1).min(h - 1);
-            let delta: Vec<f32> = p.latents[k * d..(k + 1) * d]
-                .iter()
-                .zip(z)
-                .map(|(a, b)| a - b)
-                .collect();
-            next.extend(model.delta_norm.normalize_vec(&delta));
-        }
-        let b = states.len();
-        let cur = Tensor::from_vec(latents.concat(), (b, d), &dev)?;
-        let next = Tensor::from_vec(next, (b, d), &dev)?;
-        let actions = self
-            .inverse_dynamics
-            .forward(&cur, &next)?
-            .to_dtype(DType::F32)?
-            .to_vec2::<f32>()?;
-        times.inverse_ns = t3.elapsed().as_nanos() as u64;
-        Ok(actions)
-    }
 }
 
 fn replan_flags(b: usize, replan: &[usize]) -> Vec<bool> {

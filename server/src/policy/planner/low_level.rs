@@ -1,0 +1,124 @@
+//! The planner's low level for one batch of a diffusion model: the condition (skills or the
+//! language MLP), the plans, and the closed-loop actions.
+
+use super::{EpisodeState, Plan, StageTimes, StepInput, skill_inputs};
+use crate::policy::diffusion::{self, Sampler};
+use crate::policy::inverse_dynamics::InverseDynamics;
+use crate::policy::language::InstructionEmbedding;
+use crate::policy::model::{Condition, SkillDiffuser};
+use crate::policy::rng::Rng;
+use crate::policy::unet1d::TemporalUnet;
+use candle_core::{DType, Device, Result, Tensor};
+use std::time::Instant;
+
+/// The planner's low level for one batch: condition, plans, closed-loop actions.
+pub(super) struct LowLevel<'a> {
+    pub(super) condition: &'a Condition,
+    pub(super) unet: &'a TemporalUnet,
+    pub(super) inverse_dynamics: &'a InverseDynamics,
+}
+
+impl LowLevel<'_> {
+    /// Replans the episodes in `replan` (skills, then plans), then acts for every episode:
+    /// normalised actions, one row per episode.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn plan_and_act(
+        &self,
+        model: &SkillDiffuser,
+        sampler: Sampler,
+        inputs: &[StepInput],
+        states: &mut [EpisodeState],
+        latents: &[Vec<f32>],
+        replan: &[usize],
+        times: &mut StageTimes,
+    ) -> Result<Vec<Vec<f32>>> {
+        let (h, d) = (model.cfg.horizon, model.cfg.observation.latent_dim());
+        let dev = Device::Cpu;
+        if !replan.is_empty() {
+            let t1 = Instant::now();
+            let sub: Vec<EpisodeState> = replan.iter().map(|&i| states[i].clone()).collect();
+            let insts: Vec<&InstructionEmbedding> = replan
+                .iter()
+                .map(|&i| inputs[i].instruction.as_ref())
+                .collect();
+            let si = skill_inputs(model, &sub, &insts)?;
+            let (condition, codes) = match self.condition {
+                Condition::Skills { predictor, vq } => {
+                    let z = predictor.forward(&si, None)?;
+                    let mut scratch = Rng::new(0); // unused: no k-means or dropout outside training
+                    let q = vq.forward(&z, false, &mut scratch)?;
+                    (q.quantized, q.indices)
+                }
+                Condition::Language(mlp) => (mlp.forward(&si)?, vec![0; replan.len()]),
+            };
+            times.skill_ns = t1.elapsed().as_nanos() as u64;
+            let t2 = Instant::now();
+            // Plans are displacements from the current latent: index 0 is inpainted with zero.
+            let cur = Tensor::zeros((replan.len(), d), DType::F32, &dev)?;
+            let mut rngs: Vec<Rng> = replan.iter().map(|&i| states[i].rng.clone()).collect();
+            let plans = {
+                let mut refs: Vec<&mut Rng> = rngs.iter_mut().collect();
+                diffusion::sample(
+                    diffusion::Denoiser {
+                        unet: self.unet,
+                        schedule: &model.schedule,
+                        cfg: &model.cfg.diffusion,
+                    },
+                    sampler,
+                    &condition,
+                    &cur,
+                    h,
+                    &mut refs,
+                )?
+            };
+            let plans = plans.to_vec3::<f32>()?;
+            for (j, &i) in replan.iter().enumerate() {
+                let s = &mut states[i];
+                s.rng = rngs[j].clone();
+                let absolute = plans[j]
+                    .iter()
+                    .flat_map(|delta| {
+                        let delta = model.delta_norm.unnormalize_vec(delta);
+                        latents[i]
+                            .iter()
+                            .zip(delta)
+                            .map(|(z, dz)| z + dz)
+                            .collect::<Vec<_>>()
+                    })
+                    .collect();
+                s.plan = Some(Plan {
+                    latents: absolute,
+                    made_at: s.step,
+                    skill: codes[j],
+                });
+            }
+            times.denoise_ns = t2.elapsed().as_nanos() as u64;
+        }
+        // 3. act closed-loop: Ψ(observed s_t, normalised displacement to the next planned latent)
+        let t3 = Instant::now();
+        let mut next = Vec::with_capacity(states.len() * d);
+        for (s, z) in states.iter().zip(latents) {
+            let p = s
+                .plan
+                .as_ref()
+                .expect("every episode has a plan after step 2: this is a bug");
+            let k = ((s.step - p.made_at) as usize + 1).min(h - 1);
+            let delta: Vec<f32> = p.latents[k * d..(k + 1) * d]
+                .iter()
+                .zip(z)
+                .map(|(a, b)| a - b)
+                .collect();
+            next.extend(model.delta_norm.normalize_vec(&delta));
+        }
+        let b = states.len();
+        let cur = Tensor::from_vec(latents.concat(), (b, d), &dev)?;
+        let next = Tensor::from_vec(next, (b, d), &dev)?;
+        let actions = self
+            .inverse_dynamics
+            .forward(&cur, &next)?
+            .to_dtype(DType::F32)?
+            .to_vec2::<f32>()?;
+        times.inverse_ns = t3.elapsed().as_nanos() as u64;
+        Ok(actions)
+    }
+}
