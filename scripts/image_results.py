@@ -1,0 +1,152 @@
+"""The visual-only comparison behind docs/images.md and the README: our methods and baselines
+side by side with the paper's numbers, from the evaluation results already on disk.
+
+    python3 scripts/image_results.py [--results docs/results] [--out docs/results/images]
+
+Reads ``<results>/<run>/results.json`` for the runs below (missing runs are skipped) and writes
+``<out>/summary.json``, ``<out>/summary.md`` and ``<out>/comparison.png`` (per-task success with
+95% Wilson intervals, one bar per run, and the paper's averages as dashed lines).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+# (suite, run directory, label)
+RUNS = [
+    ("mt10", "mt10-image", "SkillDiffuser (EfficientNet + PCA)"),
+    ("mt10", "mt10-image-lang-diffuser", "Lang Diffuser"),
+    ("mt10", "mt10-image-flat-bc", "flat BC"),
+    ("mt10", "mt10-state", "SkillDiffuser, state (reference)"),
+    ("lorel", "lorel-image", "SkillDiffuser (EfficientNet + PCA)"),
+    ("lorel", "lorel-image-cnn", "SkillDiffuser (LOReL CNN, trained)"),
+    ("lorel", "lorel-image-lang-diffuser", "Lang Diffuser"),
+    ("lorel", "lorel-state", "SkillDiffuser, state (reference)"),
+]
+# Where each LOReL run's composition results are (default: ``<run>-compose``).
+COMPOSE = {"lorel-state": "lorel-compose-state"}
+# The paper's visual-only results (Tables 1-3): MT10 average; LOReL task-wise, rephrasal-wise, compositions.
+PAPER = {
+    "mt10": {"SkillDiffuser": 23.3, "Lang Diffuser": 16.7, "LISA": 13.8, "Flat R3M": 13.3},
+    "lorel": {"SkillDiffuser": {"tasks": 43.0, "rephrasals": 39.7, "compositions": 25.2}},
+}
+
+
+def _pct(x: float) -> float:
+    return round(100.0 * x, 1)
+
+
+def _codes_used(r: dict) -> int | None:
+    """Skills chosen at least once (None for models without skills)."""
+    if not r["server"]["num_skills"]:
+        return None
+    m = r.get("skills_by_word", {})
+    return m.get("codes_used", sum(1 for row in m.get("counts", []) if sum(row) > 0))
+
+
+def summarise(results: Path) -> dict:
+    out: dict = {"mt10": [], "lorel": [], "paper": PAPER}
+    for suite, run, label in RUNS:
+        f = results / run / "results.json"
+        if not f.exists():
+            continue
+        r = json.loads(f.read_text())
+        o = r["overall"]
+        row = {"run": run, "label": label, "planner": r["server"].get("planner", "skill_diffuser"),
+                   "encoder": r["server"].get("observation_encoder", ""), "episodes": o["n"],
+                   "seeds": sorted(o.get("per_seed", {})), "average": _pct(o["rate"]),
+                   "ci": [_pct(c) for c in o["ci"]],
+                   "tasks": {t: _pct(v["rate"]) for t, v in r["tasks"].items()},
+                   "codes_used": _codes_used(r), "num_skills": r["server"]["num_skills"]}
+        if suite == "lorel":
+            row["rephrasals"] = {c: _pct(v["rate"]) for c, v in r["rephrase"]["categories"].items()}
+            row["rephrasal_average"] = _pct(r["rephrase"]["average"])
+            comp = results / COMPOSE.get(run, f"{run}-compose") / "results.json"
+            if comp.exists():
+                c = json.loads(comp.read_text())["overall"]
+                row["compositions"] = {"rate": _pct(c["rate"]), "ci": [_pct(x) for x in c["ci"]], "episodes": c["n"]}
+        out[suite].append(row)
+    return out
+
+
+def markdown(s: dict) -> str:
+    lines = ["## MT10, visual-only (average of per-task rates, 95% CI)", "",
+             "| run | episodes (seeds) | average | 95% CI | codes used |", "|---|---|---|---|---|"]
+    for r in s["mt10"]:
+        lines.append(f"| {r['label']} | {r['episodes']} ({len(r['seeds'])}) | **{r['average']}%** | "
+                     f"[{r['ci'][0]}, {r['ci'][1]}] | {r['codes_used'] if r['codes_used'] is not None else '–'} |")
+    lines += ["", "Paper (R3M features): " + ", ".join(f"{k} {v}%" for k, v in PAPER["mt10"].items()), ""]
+    if s["mt10"]:
+        tasks = list(s["mt10"][0]["tasks"])
+        lines += ["| task | " + " | ".join(r["label"] for r in s["mt10"]) + " |",
+                  "|---|" + "---|" * len(s["mt10"])]
+        lines += [f"| {t} | " + " | ".join(f"{r['tasks'].get(t, '–')}%" for r in s["mt10"]) + " |" for t in tasks]
+    lines += ["", "## LOReL-style, visual-only", "",
+              "| run | episodes (seeds) | task average | 95% CI (pooled) | rephrasal average | compositions | codes used |",
+              "|---|---|---|---|---|---|---|"]
+    for r in s["lorel"]:
+        c = r.get("compositions")
+        comp = f"{c['rate']}% [{c['ci'][0]}, {c['ci'][1]}] of {c['episodes']}" if c else "–"
+        lines.append(f"| {r['label']} | {r['episodes']} ({len(r['seeds'])}) | **{r['average']}%** | "
+                     f"[{r['ci'][0]}, {r['ci'][1]}] | {r['rephrasal_average']}% | {comp} | "
+                     f"{r['codes_used'] if r['codes_used'] is not None else '–'} |")
+    p = PAPER["lorel"]["SkillDiffuser"]
+    lines += ["", (f"Paper (SkillDiffuser, images, 40k trajectories): tasks {p['tasks']}%, rephrasals "
+              f"{p['rephrasals']}%, compositions {p['compositions']}%."), ""]
+    if s["lorel"]:
+        tasks = list(s["lorel"][0]["tasks"])
+        cats = list(s["lorel"][0]["rephrasals"])
+        lines += ["| task / rephrasing | " + " | ".join(r["label"] for r in s["lorel"]) + " |",
+                  "|---|" + "---|" * len(s["lorel"])]
+        lines += [f"| {t} | " + " | ".join(f"{r['tasks'].get(t, '–')}%" for r in s["lorel"]) + " |" for t in tasks]
+        lines += [f"| *{c}* | " + " | ".join(f"{r['rephrasals'].get(c, '–')}%" for r in s["lorel"]) + " |"
+                  for c in cats]
+    return "\n".join(lines) + "\n"
+
+
+def plot(s: dict, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, axes = plt.subplots(2, 1, figsize=(12, 8))
+    for ax, suite, paper in [(axes[0], "mt10", PAPER["mt10"]["SkillDiffuser"]),
+                             (axes[1], "lorel", PAPER["lorel"]["SkillDiffuser"]["tasks"])]:
+        runs = s[suite]
+        if not runs:
+            continue
+        tasks = list(runs[0]["tasks"]) + ["average"]
+        x = np.arange(len(tasks))
+        w = 0.8 / len(runs)
+        for i, r in enumerate(runs):
+            v = [r["tasks"].get(t, 0.0) for t in tasks[:-1]] + [r["average"]]
+            ax.bar(x + (i - (len(runs) - 1) / 2) * w, v, w, label=f"{r['label']} ({r['average']}%)")
+        ax.axhline(paper, ls="--", c="k", lw=1, label=f"paper SkillDiffuser ({paper}%)")
+        ax.set_xticks(x, tasks, rotation=20, ha="right", fontsize=8)
+        ax.set_ylabel("success %")
+        ax.set_ylim(0, 105)
+        ax.set_title(f"{'MT10' if suite == 'mt10' else 'LOReL-style'}, visual-only: per-task success")
+        ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--results", type=Path, default=Path("docs/results"))
+    ap.add_argument("--out", type=Path, default=Path("docs/results/images"))
+    a = ap.parse_args()
+    s = summarise(a.results)
+    a.out.mkdir(parents=True, exist_ok=True)
+    (a.out / "summary.json").write_text(json.dumps(s, indent=1))
+    (a.out / "summary.md").write_text(markdown(s))
+    plot(s, a.out / "comparison.png")
+    print(f"wrote {a.out}/summary.json, summary.md, comparison.png")
+
+
+if __name__ == "__main__":
+    main()
