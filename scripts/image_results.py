@@ -17,10 +17,12 @@ from pathlib import Path
 # (suite, run directory, label)
 RUNS = [
     ("mt10", "mt10-image", "SkillDiffuser (EfficientNet + PCA)"),
+    ("mt10", "mt10-image-dead-code", "SkillDiffuser + dead-code restarts"),
     ("mt10", "mt10-image-lang-diffuser", "Lang Diffuser"),
     ("mt10", "mt10-image-flat-bc", "flat BC"),
     ("mt10", "mt10-state", "SkillDiffuser, state (reference)"),
     ("lorel", "lorel-image", "SkillDiffuser (EfficientNet + PCA)"),
+    ("lorel", "lorel-image-dead-code", "SkillDiffuser + dead-code restarts"),
     ("lorel", "lorel-image-cnn", "SkillDiffuser (LOReL CNN, trained)"),
     ("lorel", "lorel-image-lang-diffuser", "Lang Diffuser"),
     ("lorel", "lorel-state", "SkillDiffuser, state (reference)"),
