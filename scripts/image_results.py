@@ -129,9 +129,9 @@ def plot(s: dict, path: Path) -> None:
         ax.axhline(paper, ls="--", c="k", lw=1, label=f"paper SkillDiffuser ({paper}%)")
         ax.set_xticks(x, tasks, rotation=20, ha="right", fontsize=8)
         ax.set_ylabel("success %")
-        ax.set_ylim(0, 105)
+        ax.set_ylim(0, 135)  # room for the legend above the bars
         ax.set_title(f"{'MT10' if suite == 'mt10' else 'LOReL-style'}, visual-only: per-task success")
-        ax.legend(fontsize=7, ncol=2)
+        ax.legend(fontsize=7, ncol=3, loc="upper center")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
