@@ -99,6 +99,7 @@ def test_evaluate(image_model, eval_benchmark, tmp_path):
         assert 1 <= r["skills_by_word"]["codes_used"] <= s["num_skills"]
     else:
         assert not (tmp_path / "skills.png").exists()
+        assert r["skills_by_word"]["codes_used"] == 0, "a model without skills uses no codes"
 
 
 def test_refuses_other_observations(image_model):

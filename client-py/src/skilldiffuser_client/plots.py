@@ -54,7 +54,8 @@ def skill_word_matrix(records: Iterable[Mapping], num_skills: int | None = None)
     ``0 .. K-1`` with K the larger of ``num_skills`` and the highest index seen + 1.
 
     Returns ``{"words", "skills", "counts", "frequency", "codes_used"}`` (JSON-ready;
-    ``codes_used`` is the number of skills chosen at least once — the paper's "11 of 20").
+    ``codes_used`` is the number of skills chosen at least once — the paper's "11 of 20"; 0 for
+    models without skills, whose replies all carry skill 0).
     """
     records = list(records)
     words: list[str] = []
@@ -73,7 +74,7 @@ def skill_word_matrix(records: Iterable[Mapping], num_skills: int | None = None)
     totals = counts.sum(axis=0, keepdims=True)
     freq = np.divide(counts, totals, out=np.zeros(counts.shape, dtype=np.float64), where=totals > 0)
     return dict(words=words, skills=list(range(k_rows)), counts=counts.tolist(), frequency=freq.tolist(),
-                codes_used=int((counts.sum(axis=1) > 0).sum()))
+                codes_used=int((counts.sum(axis=1) > 0).sum()) if num_skills != 0 else 0)
 
 
 def success_bar_chart(results: Mapping, path: str | pathlib.Path, title: str | None = None) -> pathlib.Path:

@@ -85,6 +85,14 @@ impl Default for ModelConfig {
 }
 
 impl ModelConfig {
+    /// Number of discrete skills: the codebook's size for SkillDiffuser, 0 for the baselines.
+    pub fn num_skills(&self) -> usize {
+        match self.planner {
+            PlannerKind::SkillDiffuser => self.vq.num_codes,
+            PlannerKind::LangDiffuser | PlannerKind::FlatBc => 0,
+        }
+    }
+
     /// Checks the settings fit together, naming the first field that does not.
     pub fn validate(&self) -> anyhow::Result<()> {
         use anyhow::ensure;

@@ -156,7 +156,7 @@ impl SkillDiffuser {
 
     /// Number of discrete skills (0 for the baselines).
     pub fn num_skills(&self) -> usize {
-        self.vq().map_or(0, |_| self.cfg.vq.num_codes)
+        self.cfg.num_skills()
     }
 
     /// Replaces the U-Net by its forward-only twin over packed weights (what planning runs;

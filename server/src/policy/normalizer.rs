@@ -49,6 +49,18 @@ impl LimitsNormalizer {
         (lo, hi)
     }
 
+    /// Normalises row-major rows of `lo.len()` values with statistics from [`Self::stats`]
+    /// (before a normaliser exists, e.g. while preparing training data).
+    pub fn normalize_rows(x: &[f32], lo: &[f32], hi: &[f32]) -> Vec<f32> {
+        x.chunks(lo.len())
+            .flat_map(|r| {
+                r.iter()
+                    .zip(lo.iter().zip(hi))
+                    .map(|(v, (l, h))| 2.0 * (v - l) / (h - l) - 1.0)
+            })
+            .collect()
+    }
+
     /// Normalises `(…, D)`.
     pub fn normalize(&self, xs: &Tensor) -> Result<Tensor> {
         let range = (&self.max - &self.min)?;

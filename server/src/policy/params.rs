@@ -142,7 +142,7 @@ impl ParamStore {
 }
 
 /// Converts one safetensors view (f32 only: our checkpoints are f32) into a CPU tensor.
-fn safetensor_to_tensor(view: &safetensors::tensor::TensorView<'_>) -> anyhow::Result<Tensor> {
+pub fn safetensor_to_tensor(view: &safetensors::tensor::TensorView<'_>) -> anyhow::Result<Tensor> {
     if view.dtype() != safetensors::Dtype::F32 {
         bail!("dtype {:?}, expected F32", view.dtype());
     }

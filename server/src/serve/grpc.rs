@@ -10,7 +10,6 @@ use super::metrics::Metrics;
 use super::pb;
 use crate::policy::StepInput;
 use crate::policy::encoders::ObservationConfig;
-use crate::policy::language_mlp::PlannerKind;
 use crate::policy::packed::WeightPrecision;
 use std::pin::Pin;
 use std::sync::Arc;
@@ -253,11 +252,7 @@ impl pb::policy_server::Policy for PolicyService {
                 }),
                 horizon: m.horizon as u32,
                 replan_every: m.replan_every as u32,
-                num_skills: if m.planner == PlannerKind::SkillDiffuser {
-                    m.vq.num_codes as u32
-                } else {
-                    0
-                },
+                num_skills: m.num_skills() as u32,
                 planner: m.planner.name().into(),
                 diffusion_steps: m.diffusion.schedule.timesteps as u32,
                 default_sampler: Some(convert::sampler_to_pb(m.diffusion.sampler)),

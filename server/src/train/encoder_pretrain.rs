@@ -67,15 +67,7 @@ pub fn pretrain_cnn(
         s_dim.max(1),
     );
     let (alo, ahi) = LimitsNormalizer::stats(raw.iter().flat_map(|(_, _, x, _)| x.chunks(a)), a);
-    let norm = |x: &[f32], lo: &[f32], hi: &[f32]| -> Vec<f32> {
-        x.chunks(lo.len())
-            .flat_map(|r| {
-                r.iter()
-                    .zip(lo.iter().zip(hi))
-                    .map(|(v, (l, h))| 2.0 * (v - l) / (h - l).max(1e-6) - 1.0)
-            })
-            .collect()
-    };
+    let norm = LimitsNormalizer::normalize_rows;
     let episodes: Vec<Episode> = raw
         .into_iter()
         .filter(|(_, _, _, t)| *t >= 2)

@@ -11,7 +11,7 @@ use super::encoder_pretrain::pretrain_cnn;
 use crate::policy::ModelConfig;
 use crate::policy::encoders::{
     EfficientNetLite0, ImageEncoderConfig, ObservationBatch, ObservationConfig, ObservationEncoder,
-    efficientnet, fit_pca,
+    Projection, efficientnet, fit_pca,
 };
 use crate::policy::params::ParamStore;
 use anyhow::bail;
@@ -85,11 +85,7 @@ pub fn encode_episodes(
                     100.0 * kept
                 );
             }
-            let ObservationEncoder::EfficientNet(_, proj) =
-                ObservationEncoder::new(&cfg.observation, vb)?
-            else {
-                unreachable!("an efficientnet config builds an efficientnet encoder")
-            };
+            let proj = Projection::new(f, img.latent_dim, vb.pp("projection"))?;
             features
                 .into_iter()
                 .map(|v| {

@@ -152,15 +152,7 @@ pub fn train(job: &TrainJob, encoder: &LanguageEncoder) -> anyhow::Result<TrainS
     }
     // Normalise with the statistics just computed, before the model (which also needs the
     // displacement scale, computed from the normalised latents) exists.
-    let norm = |x: &[f32], lo: &[f32], hi: &[f32]| -> Vec<f32> {
-        x.chunks(lo.len())
-            .flat_map(|r| {
-                r.iter()
-                    .zip(lo.iter().zip(hi))
-                    .map(|(v, (l, h))| 2.0 * (v - l) / (h - l) - 1.0)
-            })
-            .collect()
-    };
+    let norm = LimitsNormalizer::normalize_rows;
     let episodes = chosen
         .iter()
         .zip(raw)

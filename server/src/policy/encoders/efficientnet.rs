@@ -16,8 +16,8 @@
 //! Forward only (the network is never trained here), so it runs on plain slices: channels-last
 //! im2col + matmul for the stem and the 1×1 convolutions, a direct loop for the depthwise ones.
 
-use crate::policy::params::ParamStore;
-use anyhow::{Context, bail};
+use crate::policy::params::{ParamStore, safetensor_to_tensor};
+use anyhow::Context;
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::VarBuilder;
 use std::path::Path;
@@ -125,19 +125,8 @@ pub fn insert_pretrained(
         let view = file
             .tensor(&name)
             .with_context(|| format!("{} has no tensor `{name}`", path.display()))?;
-        if view.dtype() != safetensors::Dtype::F32 {
-            bail!(
-                "{}: `{name}` is {:?}, expected F32",
-                path.display(),
-                view.dtype()
-            );
-        }
-        let data: Vec<f32> = view
-            .data()
-            .chunks_exact(4)
-            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-            .collect();
-        let t = Tensor::from_vec(data, view.shape(), &Device::Cpu)?;
+        let t =
+            safetensor_to_tensor(&view).with_context(|| format!("{}: `{name}`", path.display()))?;
         store.insert(&format!("{prefix}.{name}"), &t)?;
     }
     Ok(())
@@ -181,11 +170,28 @@ impl FoldedConv {
     }
 }
 
+/// A folded depthwise convolution as plain vectors, read by [`depthwise_same`] on every frame.
+#[derive(Debug, Clone)]
+struct Depthwise {
+    /// `(k·k, c)` row-major.
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+}
+
+impl Depthwise {
+    fn new(conv: FoldedConv) -> Result<Self> {
+        Ok(Self {
+            weight: conv.weight.flatten_all()?.to_vec1::<f32>()?,
+            bias: conv.bias.to_vec1::<f32>()?,
+        })
+    }
+}
+
 #[derive(Debug, Clone)]
 struct MbConv {
     shape: BlockShape,
     expand: Option<FoldedConv>,
-    depthwise: FoldedConv,
+    depthwise: Depthwise,
     project: FoldedConv,
 }
 
@@ -221,12 +227,12 @@ impl EfficientNetLite0 {
                         )
                     })
                     .transpose()?;
-                let depthwise = FoldedConv::new(
+                let depthwise = Depthwise::new(FoldedConv::new(
                     &vb,
                     &format!("{p}._depthwise_conv"),
                     &format!("{p}._bn1"),
                     (s.expanded, 1, s.kernel),
-                )?;
+                )?)?;
                 let project = FoldedConv::new(
                     &vb,
                     &format!("{p}._project_conv"),
@@ -279,7 +285,7 @@ impl EfficientNetLite0 {
                 c: s.expanded,
                 data: y.flatten_all()?.to_vec1::<f32>()?,
             };
-            let (dw, ho, wo) = depthwise_same(&m, &blk.depthwise, s.kernel, s.stride)?;
+            let (dw, ho, wo) = depthwise_same(&m, &blk.depthwise, s.kernel, s.stride);
             y = relu6(&Tensor::from_vec(
                 dw,
                 (b * ho * wo, s.expanded),
@@ -343,14 +349,8 @@ fn im2col_same(x: &Map, k: usize, s: usize) -> (Vec<f32>, usize, usize) {
 }
 
 /// Depthwise `k×k` convolution, stride `s`, TF "same" padding, plus the folded bias.
-fn depthwise_same(
-    x: &Map,
-    conv: &FoldedConv,
-    k: usize,
-    s: usize,
-) -> Result<(Vec<f32>, usize, usize)> {
-    let w = conv.weight.flatten_all()?.to_vec1::<f32>()?; // (k·k, c)
-    let bias = conv.bias.to_vec1::<f32>()?;
+fn depthwise_same(x: &Map, conv: &Depthwise, k: usize, s: usize) -> (Vec<f32>, usize, usize) {
+    let (w, bias) = (&conv.weight, &conv.bias);
     let ((ho, pt), (wo, pl)) = (same(x.h, k, s), same(x.w, k, s));
     let c = x.c;
     let mut out = vec![0f32; x.b * ho * wo * c];
@@ -358,7 +358,7 @@ fn depthwise_same(
         for oy in 0..ho {
             for ox in 0..wo {
                 let acc = &mut out[((b * ho + oy) * wo + ox) * c..][..c];
-                acc.copy_from_slice(&bias);
+                acc.copy_from_slice(bias);
                 for ky in 0..k {
                     let iy = (oy * s + ky) as isize - pt as isize;
                     if iy < 0 || iy as usize >= x.h {
@@ -379,5 +379,5 @@ fn depthwise_same(
             }
         }
     }
-    Ok((out, ho, wo))
+    (out, ho, wo)
 }
