@@ -35,6 +35,7 @@ def test_evaluate_mt10(served, eval_benchmark, tmp_path):
         assert 1 <= s["mean_steps"] <= 30
         assert set(s["per_seed"]) == {"0"}
     assert r["overall"]["n"] == 2
+    assert r["policy"] == "server" and r["config"]["policy"] == "server"
     assert r["server"]["model_id"] and len(r["server"]["checkpoint_sha256"]) == 64
     assert r["config"]["episodes"] == 1 and r["protocol"]["benchmark_seeds"] == [1000]
     assert "instructions" not in r

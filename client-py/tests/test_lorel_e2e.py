@@ -42,7 +42,7 @@ def test_eval_lorel_state(lorel_state, tmp_path, capsys):
     assert r["tasks"]["open drawer"]["n"] == 12 and r["tasks"]["move white mug down"]["n"] == 13
     assert set(r["rephrase"]["categories"]) == {"seen", "unseen verb", "unseen noun", "unseen verb+noun",
                                                 "human"}
-    assert r["server"]["model_id"] and len(r["server"]["checkpoint_sha256"]) == 64
+    assert r["policy"] == "server" and r["server"]["model_id"] and len(r["server"]["checkpoint_sha256"]) == 64
     assert r["protocol"]["observation"]["kind"] == "state"
     for e in r["episodes"]:
         assert 1 <= e["steps"] <= 20

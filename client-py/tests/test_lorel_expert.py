@@ -71,7 +71,7 @@ def test_expert_evaluation(tmp_path):
                           categories=("seen", "unseen noun"), out=tmp_path)
     r = evaluate_lorel(cfg)
     on_disk = json.loads((tmp_path / "results.json").read_text())
-    assert on_disk["tasks"] == r["tasks"] and on_disk["expert"] is True and "server" not in on_disk
+    assert on_disk["tasks"] == r["tasks"] and on_disk["policy"] == "expert" and "server" not in on_disk
     assert list(r["tasks"]) == list(TASKS)
     assert all(s["n"] == 4 for s in r["tasks"].values())
     assert set(r["rephrase"]["categories"]) == {"seen", "unseen noun"}
@@ -83,7 +83,7 @@ def test_expert_evaluation(tmp_path):
     assert r["overall"]["rate"] >= 0.75
     for name in ("success.png", "rephrase.png"):
         assert (tmp_path / name).read_bytes()[:8] == PNG
-    assert not (tmp_path / "skills.png").exists()
+    assert not (tmp_path / "skills.png").exists() and "skills_by_word" not in on_disk
 
 
 def test_expert_compose_cli_and_montage(tmp_path, capsys):

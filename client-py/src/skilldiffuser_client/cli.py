@@ -63,10 +63,30 @@ def _collect_lorel(a: argparse.Namespace) -> int:
     return 0
 
 
+POLICY_HELP = ("what acts: the served model (default), uniform random actions, or the scripted "
+               "experts — the references run the same starts, protocol and outputs without a server")
+
+
+def _policy_argument(m: argparse.ArgumentParser) -> None:
+    from .eval_common import POLICIES  # noqa: PLC0415
+
+    m.add_argument("--policy", choices=POLICIES, default="server", help=POLICY_HELP)
+
+
+def _policy(a: argparse.Namespace) -> str:
+    """The chosen policy (``--expert`` is an alias of ``--policy expert``)."""
+    if getattr(a, "expert", False):
+        if a.policy not in ("server", "expert"):
+            raise SystemExit(f"skilldiffuser-eval: --expert contradicts --policy {a.policy}")
+        return "expert"
+    return a.policy
+
+
 def _lorel_parser(sub, name: str, help_text: str, steps: int) -> None:
     m = sub.add_parser(name, help=help_text)
-    m.add_argument("--server", default="127.0.0.1:50051")
-    m.add_argument("--expert", action="store_true", help="run the scripted experts instead of a server")
+    m.add_argument("--server", default="127.0.0.1:50051", help="policy server address (--policy server)")
+    _policy_argument(m)
+    m.add_argument("--expert", action="store_true", help="alias of --policy expert (the scripted experts)")
     m.add_argument("--repeats", type=int, default=5, help="episodes per instruction per seed")
     m.add_argument("--seeds", type=int, nargs="+", default=[0])
     m.add_argument("--tasks", nargs="*", default=None, help="subset of the tasks (their seen phrasing)"
@@ -87,12 +107,12 @@ def _lorel_parser(sub, name: str, help_text: str, steps: int) -> None:
 def _eval_lorel(a: argparse.Namespace) -> int:
     from .evaluate_lorel import LorelEvalConfig, evaluate_lorel, expert_montage  # noqa: PLC0415
 
-    cfg = LorelEvalConfig(server=None if a.expert else a.server, suite=a.suite, repeats=a.repeats,
+    policy = _policy(a)
+    cfg = LorelEvalConfig(server=a.server if policy == "server" else None, suite=a.suite, repeats=a.repeats,
                           seeds=tuple(a.seeds), tasks=tuple(a.tasks) if a.tasks else None,
                           categories=tuple(a.categories) if getattr(a, "categories", None) else None,
-                          workers=a.workers,
-                          max_steps=a.max_steps, stream=a.stream, ddim_steps=a.ddim_steps, expert=a.expert,
-                          out=a.out)
+                          workers=a.workers, max_steps=a.max_steps, stream=a.stream, ddim_steps=a.ddim_steps,
+                          policy=policy, out=a.out)
     evaluate_lorel(cfg)
     if a.montage:
         print(f"wrote {expert_montage(a.montage, suite=a.suite)}")
@@ -100,11 +120,12 @@ def _eval_lorel(a: argparse.Namespace) -> int:
 
 
 def eval_main(argv: list[str] | None = None) -> int:
-    """``skilldiffuser-eval mt10 | lorel | lorel-compose --server ADDR [...]``."""
+    """``skilldiffuser-eval mt10 | lorel | lorel-compose [--server ADDR | --policy random|expert] [...]``."""
     p = argparse.ArgumentParser(prog="skilldiffuser-eval")
     sub = p.add_subparsers(dest="suite", required=True)
-    m = sub.add_parser("mt10", help="success rates on Meta-World MT10 against a running server")
-    m.add_argument("--server", default="127.0.0.1:50051")
+    m = sub.add_parser("mt10", help="success rates on Meta-World MT10 (a running server, or a reference)")
+    m.add_argument("--server", default="127.0.0.1:50051", help="policy server address (--policy server)")
+    _policy_argument(m)
     m.add_argument("--episodes", type=int, default=10, help="episodes per task per seed")
     m.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     m.add_argument("--tasks", nargs="*", default=None)
@@ -124,10 +145,11 @@ def eval_main(argv: list[str] | None = None) -> int:
     from .evaluate import EvalConfig, evaluate_mt10  # noqa: PLC0415
 
     instructions = json.loads(a.instructions.read_text()) if a.instructions else None
-    cfg = EvalConfig(server=a.server, episodes=a.episodes, seeds=tuple(a.seeds),
+    cfg = EvalConfig(server=a.server if a.policy == "server" else None, episodes=a.episodes,
+                     seeds=tuple(a.seeds),
                      tasks=tuple(a.tasks) if a.tasks else None, workers=a.workers, max_steps=a.max_steps,
                      instructions=instructions, stream=a.stream, ddim_steps=a.ddim_steps, out=a.out,
-                     camera=a.camera)
+                     camera=a.camera, policy=a.policy)
     evaluate_mt10(cfg)
     return 0
 

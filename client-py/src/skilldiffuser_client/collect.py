@@ -17,7 +17,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .dataset import DatasetWriter, Recorded
-from .envs.metaworld import MT10_INSTRUCTIONS, MT10_TASKS, Mt10Env, make_mt10
+from .envs.metaworld import MT10_INSTRUCTIONS, MT10_TASKS, Mt10Env, make_mt10, scripted_expert
 
 
 @dataclass(frozen=True)
@@ -37,12 +37,9 @@ class CollectConfig:
 
 def _collect_task(args: tuple[CollectConfig, str]) -> list[tuple[Recorded, np.ndarray]]:
     cfg, task = args
-    from metaworld.policies import ENV_POLICY_MAP  # noqa: PLC0415
-
     out = []
     benches: dict[int, object] = {}
-    policy = ENV_POLICY_MAP[task]()
-    env = None
+    env, expert = None, None
     for i in range(cfg.episodes_per_task):
         bseed = cfg.seed + i // 50
         if bseed not in benches:
@@ -50,12 +47,11 @@ def _collect_task(args: tuple[CollectConfig, str]) -> list[tuple[Recorded, np.nd
             if env is not None:
                 env.close()
             env = Mt10Env(task, benches[bseed], cfg.observation, cfg.camera, cfg.size)
+            expert = scripted_expert(task, env.action_low, env.action_high)
         obs, state = env.reset(i % 50)
         observations, actions, states, success = [], [], [], False
         while True:
-            # The scripted experts return actions far outside the action space (up to ~10); the
-            # environment clips them, so the demonstration is the clipped action.
-            action = np.clip(policy.get_action(state), env.action_low, env.action_high).astype(np.float32)
+            action = expert(state)  # clipped to the action space: the action the env takes
             observations.append(obs)
             states.append(state.astype(np.float32))
             actions.append(action)

@@ -1,14 +1,16 @@
-"""What the evaluations share (``skilldiffuser-eval mt10 | lorel | lorel-compose``): the server
-check, per-process connections, the episode runner over worker processes, summaries with Wilson
-intervals, the text table and the output files (results.json and the figures).
+"""What the evaluations share (``skilldiffuser-eval mt10 | lorel | lorel-compose``): the policy
+choice (:data:`POLICIES`: the served model, uniform random actions or the suite's scripted
+experts), the server check, per-process connections, the episode runner over worker processes,
+summaries with Wilson intervals, the text table and the output files (results.json and the figures).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing as mp
 import sys
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +19,13 @@ from tqdm import tqdm
 
 from .client import PolicyClient, PolicyInfo
 from .stats import wilson_interval
+
+POLICIES = ("server", "random", "expert")
+POLICY_NAMES = {"random": "uniform random actions", "expert": "scripted experts"}
+RANDOM_STREAM = 2000  # first word of the random policy's seeds (evaluation starts use 1000)
+
+# An episode's policy: (observation, simulator state) → (action, skill chosen at this step or None).
+Act = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, int | None]]
 
 # Per-process connections by address (worker processes keep theirs for their life).
 _CLIENTS: dict[str, PolicyClient] = {}
@@ -82,6 +91,85 @@ def check_observation(info: PolicyInfo, address: str, suite: str, state_shape: t
         return "image", int(shape[0])
     raise RuntimeError(f"the model at {address} expects {info.observation_kind!r} observations; "
                        f"{suite} provides 'state' or 'image'")
+
+
+def policy_setup(policy: str, address: str | None, suite: str, state_shape: tuple[int, ...],
+                 action_dim: int) -> tuple[PolicyInfo | None, str, int, str]:
+    """(served model's spec or None, observation kind, image size, display name) of ``policy``.
+
+    ``server`` checks the model at ``address`` (:func:`server_info`, :func:`check_observation`);
+    ``random`` and ``expert`` contact no server and step state environments (neither looks at
+    the observation)."""
+    if policy not in POLICIES:
+        raise ValueError(f"unknown policy {policy!r}; choose from {list(POLICIES)}")
+    if policy != "server":
+        return None, "state", 64, POLICY_NAMES[policy]
+    if not address:
+        raise ValueError("policy 'server' needs a server address")
+    info = server_info(address)
+    kind, size = check_observation(info, address, suite, state_shape, action_dim)
+    return info, kind, size, info.model_id
+
+
+def random_rng(seed: int, episode_seed: int) -> np.random.Generator:
+    """The random policy's generator of one episode: ``default_rng([2000, seed, episode_seed])``."""
+    return np.random.default_rng([RANDOM_STREAM, seed, episode_seed])
+
+
+def state_act(fn: Callable[[np.ndarray], np.ndarray]) -> Act:
+    """A state → action function (a scripted expert) as an :data:`Act` that chooses no skills."""
+    return lambda obs, state: (fn(state), None)
+
+
+@contextlib.contextmanager
+def episode_policy(policy: str, *, server: str | None, instruction: str, seed: int, episode_seed: int,
+                   low: np.ndarray, high: np.ndarray,
+                   expert: Callable[[], Callable[[np.ndarray], np.ndarray]],
+                   stream: bool = False, ddim_steps: int | None = None) -> Iterator[Act]:
+    """The :data:`Act` of one episode under ``policy``, for the suites' episode runners.
+
+    - ``server``: an episode on ``server`` for ``instruction`` with noise seed ``episode_seed``;
+      the skill is reported at replanning steps.
+    - ``random``: actions uniform in ``[low, high]``, fresh each step, from :func:`random_rng`
+      (seed, episode_seed) — reproducible, and the same for every phrasing of a task.
+    - ``expert``: ``expert()`` (state → action), built for this episode.
+    """
+    if policy == "server":
+        with client_for(server).episode(instruction, seed=episode_seed, stream=stream) as ep:
+            def act(obs: np.ndarray, state: np.ndarray) -> tuple[np.ndarray, int | None]:
+                r = ep.plan(obs, ddim_steps=ddim_steps)
+                return r.action, (int(r.skill) if r.replanned else None)
+            yield act
+    elif policy == "random":
+        rng = random_rng(seed, episode_seed)
+        lo, hi = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
+        yield lambda obs, state: (rng.uniform(lo, hi).astype(np.float32), None)
+    elif policy == "expert":
+        yield state_act(expert())
+    else:
+        raise ValueError(f"unknown policy {policy!r}; choose from {list(POLICIES)}")
+
+
+def policy_json(policy: str, info: PolicyInfo | None, address: str | None) -> dict:
+    """results.json's ``policy`` and, for the server, its ``server`` block (for ``random``, how its
+    actions are drawn)."""
+    if info is not None:
+        return dict(policy=policy, server=server_json(info, address))
+    if policy == "random":
+        return dict(policy=policy,
+                    random=dict(actions="uniform in the action space [low, high], fresh each step",
+                                generator=f"default_rng([{RANDOM_STREAM}, seed, episode_seed])"))
+    return dict(policy=policy)
+
+
+def skills_json(records: list[dict], info: PolicyInfo | None) -> dict:
+    """results.json's ``skills_by_word`` (the heatmap's matrix) for a served model; nothing for the
+    reference policies, which choose no skills."""
+    if info is None:
+        return {}
+    from .plots import skill_word_matrix  # noqa: PLC0415 — plots imports matplotlib lazily
+
+    return dict(skills_by_word=skill_word_matrix(records, info.num_skills))
 
 
 def run_jobs(fn: Callable[[Any], dict], jobs: Sequence, workers: int, desc: str) -> list[dict]:
@@ -193,7 +281,8 @@ def write_outputs(results: dict, out: Path, records: list[dict], num_skills: int
                   charts: Mapping[str, tuple[Mapping, str | None]]) -> None:
     """Writes ``out/results.json``, one success bar chart per entry of ``charts``
     (file name → (results-like mapping with ``tasks`` and ``overall``, title or None for the
-    default)) and, when the model has skills, ``out/skills.png``; prints what it wrote."""
+    default)) and, when a served model has skills (``num_skills``; None for the reference
+    policies), ``out/skills.png``; prints what it wrote."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(results, indent=1))
@@ -205,6 +294,8 @@ def write_outputs(results: dict, out: Path, records: list[dict], num_skills: int
             written.append(success_bar_chart(res, out / name, title=title))
         if num_skills:
             written.append(skill_heatmap(records, out / "skills.png", num_skills=num_skills))
+        else:  # no skills chosen: no heatmap, and none left over from an earlier run in ``out``
+            (out / "skills.png").unlink(missing_ok=True)
         print("wrote " + ", ".join(str(p) for p in written))
     except ImportError as e:
         print(f"wrote {out / 'results.json'} (no plots: {e}; install skilldiffuser-client[plots])",

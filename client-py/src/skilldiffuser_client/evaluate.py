@@ -1,4 +1,4 @@
-"""``skilldiffuser-eval mt10``: success rates of a served policy on Meta-World MT10.
+"""``skilldiffuser-eval mt10``: success rates of a served policy (or a reference) on Meta-World MT10.
 
 Protocol. For each evaluation seed ``s`` the benchmark is ``MT10(seed=1000 + s)``: its goal
 variations are sampled independently of the collection benchmarks (``MT10(0)``, ``MT10(1)``, …
@@ -9,6 +9,12 @@ reproducible and every instruction of a task sees the same goals and noise. The 
 the paper's annotation (:data:`MT10_INSTRUCTIONS`) or, with ``instructions``, each of the given
 ones in turn. An episode runs ``plan → step`` until Meta-World reports success (it then ends) or
 ``max_steps`` steps.
+
+``policy`` (:data:`.eval_common.POLICIES`): ``server`` (the model at ``server``), or a reference
+run through the same protocol, code path and outputs without a server: ``random`` (uniform
+actions in the action space from ``default_rng([2000, s, episode_seed])``) or ``expert``
+(Meta-World's scripted policy of the task, :func:`.envs.metaworld.scripted_expert`). The
+references step state environments and record no skills.
 
 Environments step in ``workers`` spawned processes, each with its own benchmark and its own
 connection, one episode on the server per environment; ``workers=1`` runs in this process (and
@@ -23,15 +29,15 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from .client import PolicyClient, PolicyInfo
-from .envs.metaworld import MT10_INSTRUCTIONS, MT10_TASKS, Mt10Env, make_mt10
+from .envs.metaworld import MT10_INSTRUCTIONS, MT10_TASKS, Mt10Env, make_mt10, scripted_expert
 from .eval_common import (
-    check_observation,
-    client_for,
+    Act,
+    episode_policy,
     format_table,
+    policy_json,
+    policy_setup,
     run_jobs,
-    server_info,
-    server_json,
+    skills_json,
     summarise,
     write_outputs,
 )
@@ -48,7 +54,7 @@ MT10_ACTION_DIM = 4
 class EvalConfig:
     """What to evaluate (see the module docstring for the protocol)."""
 
-    server: str
+    server: str | None = "127.0.0.1:50051"  # used by policy "server" only
     episodes: int = 10
     seeds: tuple[int, ...] = (0, 1, 2)
     tasks: tuple[str, ...] | None = None
@@ -59,6 +65,7 @@ class EvalConfig:
     ddim_steps: int | None = None
     out: Path = Path("runs/eval-mt10")
     camera: str = "corner"
+    policy: str = "server"  # or "random", "expert"
 
 
 @dataclass(frozen=True)
@@ -105,38 +112,42 @@ def _env(job: _Job, camera: str) -> Mt10Env:
     return env
 
 
-def run_episode(client: PolicyClient, env: Mt10Env, instruction: str, variation: int, seed: int,
-                max_steps: int = 500, stream: bool = False, ddim_steps: int | None = None) -> dict:
-    """One episode: ``plan → step`` until success or ``max_steps``.
+def run_episode(env: Mt10Env, variation: int, act: Act, max_steps: int = 500) -> dict:
+    """One episode on goal variation ``variation``: ``act(observation, state)`` → (action, skill
+    chosen at this step or None), then ``step``, until success or ``max_steps``.
 
     Returns ``{success, steps, skills, replan_steps}``: ``skills[j]`` is the skill chosen at the
     j-th replanning step, taken at step ``replan_steps[j]``.
     """
-    obs, _ = env.reset(variation)
+    obs, state = env.reset(variation)
     skills: list[int] = []
     replan_steps: list[int] = []
     success, steps = False, 0
-    with client.episode(instruction, seed=seed, stream=stream) as ep:
-        while steps < max_steps:
-            r = ep.plan(obs, ddim_steps=ddim_steps)
-            if r.replanned:
-                skills.append(int(r.skill))
-                replan_steps.append(steps)
-            s = env.step(r.action)
-            steps += 1
-            obs = s.observation
-            if s.success:
-                success = True
-                break
-            if s.truncated:
-                break
+    while steps < max_steps:
+        action, skill = act(obs, state)
+        if skill is not None:
+            skills.append(int(skill))
+            replan_steps.append(steps)
+        s = env.step(action)
+        steps += 1
+        obs, state = s.observation, s.state
+        if s.success:
+            success = True
+            break
+        if s.truncated:
+            break
     return dict(success=success, steps=steps, skills=skills, replan_steps=replan_steps)
 
 
 def _run_job(arg: tuple[EvalConfig, _Job]) -> dict:
     cfg, job = arg
-    out = run_episode(client_for(cfg.server), _env(job, cfg.camera), job.instruction, job.variation,
-                      job.episode_seed, cfg.max_steps, cfg.stream, cfg.ddim_steps)
+    env = _env(job, cfg.camera)
+    low, high = env.action_low, env.action_high
+    with episode_policy(cfg.policy, server=cfg.server, instruction=job.instruction, seed=job.seed,
+                        episode_seed=job.episode_seed, low=low, high=high,
+                        expert=lambda: scripted_expert(job.task, low, high),
+                        stream=cfg.stream, ddim_steps=cfg.ddim_steps) as act:
+        out = run_episode(env, job.variation, act, cfg.max_steps)
     return dict(task=job.task, instruction=job.instruction, seed=job.seed, episode=job.episode,
                 benchmark_seed=job.benchmark_seed, variation=job.variation,
                 episode_seed=job.episode_seed, **out)
@@ -166,11 +177,6 @@ def _instructions(cfg: EvalConfig, tasks: list[str]) -> dict[str, list[str]]:
     return out
 
 
-def _observation(info: PolicyInfo, address: str) -> tuple[str, int]:
-    """(kind, image size) the MT10 environments must produce for this model, or a clear error."""
-    return check_observation(info, address, "MT10", MT10_STATE_SHAPE, MT10_ACTION_DIM)
-
-
 def _config_json(cfg: EvalConfig) -> dict:
     d = dataclasses.asdict(cfg)
     d["out"] = str(cfg.out)
@@ -178,34 +184,29 @@ def _config_json(cfg: EvalConfig) -> dict:
 
 
 def evaluate_mt10(cfg: EvalConfig) -> dict:
-    """Runs the evaluation against the server at ``cfg.server``; prints the table, writes
-    ``out/results.json``, ``out/success.png`` and ``out/skills.png``; returns the results.
+    """Runs the evaluation under ``cfg.policy`` (the server at ``cfg.server``, or a reference);
+    prints the table, writes ``out/results.json``, ``out/success.png`` and, for a served model
+    with skills, ``out/skills.png``; returns the results.
 
-    The results hold ``config``, ``protocol``, ``server`` (model_id, checkpoint_sha256, …),
-    ``tasks`` (per task: n, successes, rate, ci, mean_steps, per_seed rates), ``overall``,
-    ``instructions`` (per task and instruction, when ``cfg.instructions`` is given),
-    ``skills_by_word`` (the heatmap's matrix) and ``episodes`` (every episode's record: task,
-    instruction, seed, variation, success, steps, the skills chosen at replanning steps).
+    The results hold ``config``, ``protocol``, ``policy``, for the server ``server`` (model_id,
+    checkpoint_sha256, …), ``tasks`` (per task: n, successes, rate, ci, mean_steps, per_seed
+    rates), ``overall``, ``instructions`` (per task and instruction, when ``cfg.instructions`` is
+    given), for the server ``skills_by_word`` (the heatmap's matrix) and ``episodes`` (every
+    episode's record: task, instruction, seed, variation, success, steps, the skills chosen at
+    replanning steps — none for the references).
     """
     if cfg.episodes < 1 or not cfg.seeds or cfg.max_steps < 1:
         raise ValueError("need episodes >= 1, at least one seed and max_steps >= 1")
     tasks = _tasks(cfg)
     instructions = _instructions(cfg, tasks)
 
-    info = server_info(cfg.server)
-    kind, size = _observation(info, cfg.server)
-    trained = set(info.training_instructions)
-    for t in tasks:
-        if not cfg.instructions or t not in cfg.instructions:
-            if MT10_INSTRUCTIONS[t] not in trained:
-                print(f"note: {t}: {MT10_INSTRUCTIONS[t]!r} is not one of the model's training instructions",
-                      file=sys.stderr)
+    info, kind, size, name = policy_setup(cfg.policy, cfg.server, "MT10", MT10_STATE_SHAPE, MT10_ACTION_DIM)
+    if info is not None:
+        _note_untrained(cfg, tasks, set(info.training_instructions))
 
     jobs = [_Job(s, t, i, ins, kind, size)
             for s in cfg.seeds for t in tasks for i in range(cfg.episodes) for ins in instructions[t]]
-    records = run_jobs(_run_job, [(cfg, j) for j in jobs], cfg.workers, f"eval mt10 ({info.model_id})")
-
-    from .plots import skill_word_matrix  # noqa: PLC0415 — plots imports matplotlib lazily
+    records = run_jobs(_run_job, [(cfg, j) for j in jobs], cfg.workers, f"eval mt10 ({name})")
 
     results = dict(
         config=_config_json(cfg),
@@ -213,16 +214,24 @@ def evaluate_mt10(cfg: EvalConfig) -> dict:
             benchmark="metaworld.MT10", benchmark_seeds=[BENCHMARK_SEED_OFFSET + s for s in cfg.seeds],
             variation="episode i uses goal variation i mod 50",
             episode_seed="seed*100000 + task_index*1000 + i",
-            observation=dict(kind=kind, shape=list(info.observation_shape),
+            observation=dict(kind=kind, shape=list(MT10_STATE_SHAPE) if kind == "state" else [size, size, 3],
                              camera=cfg.camera if kind == "image" else None),
         ),
-        server=server_json(info, cfg.server),
+        **policy_json(cfg.policy, info, cfg.server),
         **summarise(records, tasks, cfg.seeds, per_instruction=cfg.instructions is not None),
-        skills_by_word=skill_word_matrix(records, info.num_skills),
+        **skills_json(records, info),
         episodes=records,
     )
 
     print(format_table(results))
-    write_outputs(results, cfg.out, records, info.num_skills,
-                  {"success.png": (results, None)})
+    write_outputs(results, cfg.out, records, info.num_skills if info else None,
+                  {"success.png": (results, f"MT10 success rates — {name}")})
     return results
+
+
+def _note_untrained(cfg: EvalConfig, tasks: list[str], trained: set[str]) -> None:
+    """Notes the default instructions the served model was not trained on."""
+    for t in tasks:
+        if (not cfg.instructions or t not in cfg.instructions) and MT10_INSTRUCTIONS[t] not in trained:
+            print(f"note: {t}: {MT10_INSTRUCTIONS[t]!r} is not one of the model's training instructions",
+                  file=sys.stderr)

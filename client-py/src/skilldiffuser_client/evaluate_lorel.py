@@ -15,15 +15,18 @@ run is deterministic per (seed, instruction, repeat). An episode ends at the fir
 of the task's motions hold (LOReL's ``done = success``) or after ``max_steps``. The observation is
 what the served model expects: the 12-d state or a square RGB image of its size.
 
-``expert=True`` runs the scripted experts (:mod:`.envs.lorel_expert`) through the same protocol
-without a server: the environment's sanity check and an upper baseline.
+``policy`` (:data:`.eval_common.POLICIES`): ``server`` (the model at ``server``), or a reference
+run through the same protocol, code path and outputs without a server: ``expert`` (the scripted
+experts, :mod:`.envs.lorel_expert`: the environment's sanity check and an upper baseline; the
+older ``expert=True`` is an alias) or ``random`` (uniform actions in [-1, 1]⁴ from
+``default_rng([2000, s, episode_seed])``: the lower baseline). The references step the state
+environment and record no skills.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import sys
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,13 +37,16 @@ from .envs.lorel_expert import Expert
 from .envs.lorel_instructions import CATEGORIES, COMPOSITIONS, eval_instructions
 from .envs.lorel_tasks import TASKS, Motion, eval_init, holds_all
 from .eval_common import (
-    check_observation,
-    client_for,
+    POLICIES,
+    Act,
+    episode_policy,
     format_table,
     pct,
+    policy_json,
+    policy_setup,
     run_jobs,
-    server_info,
-    server_json,
+    skills_json,
+    state_act,
     summarise,
     summary,
     write_outputs,
@@ -65,8 +71,18 @@ class LorelEvalConfig:
     max_steps: int | None = None  # default: 20 (lorel) or 40 (lorel-compose)
     stream: bool = False
     ddim_steps: int | None = None
-    expert: bool = False
+    expert: bool = False  # alias of policy="expert"
     out: Path = Path("runs/eval-lorel")
+    policy: str = "server"  # or "random", "expert"
+
+    def __post_init__(self):
+        if self.expert and self.policy not in ("server", "expert"):
+            raise ValueError(f"expert=True contradicts policy={self.policy!r}")
+        policy = "expert" if self.expert else self.policy
+        if policy not in POLICIES:
+            raise ValueError(f"unknown policy {policy!r}; choose from {list(POLICIES)}")
+        object.__setattr__(self, "policy", policy)
+        object.__setattr__(self, "expert", policy == "expert")
 
 
 @dataclass(frozen=True)
@@ -102,8 +118,7 @@ def episode_start(seed: int, task_index: int, repeat: int, motions: tuple[Motion
     return rng, joints, hand
 
 
-def run_episode(env: LorelEnv, start: tuple, motions: tuple[Motion, ...], max_steps: int,
-                act: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, int | None]],
+def run_episode(env: LorelEnv, start: tuple, motions: tuple[Motion, ...], max_steps: int, act: Act,
                 frames: list | None = None, frame_size: int | None = None) -> dict:
     """One episode from ``start`` (:func:`episode_start`): ``act(observation, state)`` → (action,
     skill chosen at this step or None) until all ``motions`` hold or ``max_steps``.
@@ -134,11 +149,6 @@ def run_episode(env: LorelEnv, start: tuple, motions: tuple[Motion, ...], max_st
     return dict(success=success, steps=steps, skills=skills, replan_steps=replan_steps)
 
 
-def _expert_policy(expert: Expert) -> Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, None]]:
-    """The expert as :func:`run_episode`'s ``act`` (it reads the state, whatever the observation)."""
-    return lambda obs, state: (expert.act(state), None)
-
-
 # Per-process environments by (observation kind, size).
 _ENVS: dict[tuple[str, int], LorelEnv] = {}
 
@@ -162,15 +172,11 @@ def _run_job(arg: tuple[LorelEvalConfig, _Job]) -> dict:
     motions = task_motions(cfg.suite)[job.task]
     start = episode_start(job.seed, job.task_index, job.repeat, motions)
     env = _env(job.observation, job.size)
-    steps = cfg.max_steps or STEPS[cfg.suite]
-    if cfg.expert:
-        out = run_episode(env, start, motions, steps, _expert_policy(Expert(motions)))
-    else:
-        with client_for(cfg.server).episode(job.instruction, seed=job.episode_seed, stream=cfg.stream) as ep:
-            def act(obs: np.ndarray, state: np.ndarray):
-                r = ep.plan(obs, ddim_steps=cfg.ddim_steps)
-                return r.action, (r.skill if r.replanned else None)
-            out = run_episode(env, start, motions, steps, act)
+    with episode_policy(cfg.policy, server=cfg.server, instruction=job.instruction, seed=job.seed,
+                        episode_seed=job.episode_seed, low=env.action_low, high=env.action_high,
+                        expert=lambda: Expert(motions).act, stream=cfg.stream,
+                        ddim_steps=cfg.ddim_steps) as act:
+        out = run_episode(env, start, motions, cfg.max_steps or STEPS[cfg.suite], act)
     return dict(task=job.task, instruction=job.instruction, category=job.category, entry=job.entry,
                 seed=job.seed, repeat=job.repeat, episode=job.repeat, episode_seed=job.episode_seed, **out)
 
@@ -213,24 +219,20 @@ def format_rephrase(rephrase: dict) -> str:
 
 
 def evaluate_lorel(cfg: LorelEvalConfig) -> dict:
-    """Runs the evaluation (against ``cfg.server``, or the experts); prints the tables, writes
-    ``out/results.json``, ``out/success.png`` (per task), for ``lorel`` ``out/rephrase.png``, and
-    for a model ``out/skills.png``; returns the results.
+    """Runs the evaluation under ``cfg.policy`` (against ``cfg.server``, or a reference); prints
+    the tables, writes ``out/results.json``, ``out/success.png`` (per task), for ``lorel``
+    ``out/rephrase.png``, and for a served model with skills ``out/skills.png``; returns the results.
 
-    The results hold ``config``, ``protocol``, ``server`` (or ``expert: true``), ``tasks``,
+    The results hold ``config``, ``protocol``, ``policy``, for the server ``server``, ``tasks``,
     ``overall``, ``instructions`` (per task and instruction; duplicates pooled), for ``lorel``
-    ``rephrase`` (``categories``, ``average``), ``skills_by_word`` and ``episodes``.
+    ``rephrase`` (``categories``, ``average``), for the server ``skills_by_word``, and ``episodes``.
     """
     if cfg.repeats < 1 or not cfg.seeds or (cfg.max_steps is not None and cfg.max_steps < 1):
         raise ValueError("need repeats >= 1, at least one seed and max_steps >= 1")
     entries = _entries(cfg)
     steps = cfg.max_steps or STEPS[cfg.suite]
-    if cfg.expert:
-        info, kind, size, name = None, "state", 64, "scripted experts"
-    else:
-        info = server_info(cfg.server)
-        kind, size = check_observation(info, cfg.server, "LOReL", (STATE_DIM,), ACTION_DIM)
-        name = info.model_id
+    info, kind, size, name = policy_setup(cfg.policy, cfg.server, "LOReL", (STATE_DIM,), ACTION_DIM)
+    if info is not None:
         trained = set(info.training_instructions)
         missing = sorted({ins for _, _, ins, cat in entries if cat == "seen" and ins not in trained})
         if missing:
@@ -244,8 +246,6 @@ def evaluate_lorel(cfg: LorelEvalConfig) -> dict:
         _close_envs()
     tasks = list(dict.fromkeys(t for t, _, _, _ in entries))
 
-    from .plots import skill_word_matrix  # noqa: PLC0415 — plots imports matplotlib lazily
-
     config = dataclasses.asdict(cfg)
     config["out"] = str(cfg.out)
     results = dict(
@@ -258,12 +258,12 @@ def evaluate_lorel(cfg: LorelEvalConfig) -> dict:
             observation=dict(kind=kind, shape=[STATE_DIM] if kind == "state" else [size, size, 3],
                              camera="lorel" if kind == "image" else None),
         ),
-        **(dict(expert=True) if cfg.expert else dict(server=server_json(info, cfg.server))),
+        **policy_json(cfg.policy, info, cfg.server),
         **summarise(records, tasks, cfg.seeds, per_instruction=True),
     )
     if cfg.suite == "lorel":
         results["rephrase"] = _rephrase(records)
-    results["skills_by_word"] = skill_word_matrix(records, info.num_skills if info else None)
+    results.update(skills_json(records, info))
     results["episodes"] = records
 
     print(format_table(results))
@@ -289,9 +289,8 @@ def expert_montage(path: Path, size: int = 128, seed: int = 0, suite: str = "lor
         for k, (task, motions) in enumerate(task_motions(suite).items()):
             index = k if suite == "lorel" else COMPOSE_OFFSET + k
             frames: list[np.ndarray] = []
-            act = _expert_policy(Expert(motions))
-            out = run_episode(env, episode_start(seed, index, 0, motions), motions, STEPS[suite], act,
-                              frames, size)
+            out = run_episode(env, episode_start(seed, index, 0, motions), motions, STEPS[suite],
+                              state_act(Expert(motions).act), frames, size)
             starts.append(frames[0])
             ends.append(frames[1])
             verdict = f"done in {out['steps']} steps" if out["success"] else "failed"

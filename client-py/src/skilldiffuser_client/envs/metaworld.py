@@ -8,6 +8,7 @@ cameras render upside down and are turned upright. Episodes stop at 500 steps.
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -109,6 +110,17 @@ class Mt10Env:
 
     def close(self) -> None:
         self.env.close()
+
+
+def scripted_expert(task: str, low: np.ndarray, high: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """Meta-World's scripted policy for ``task`` as state → float32 action clipped to ``[low, high]``.
+
+    The scripted experts return actions far outside the action space (up to ~10); the environment
+    clips them, so the clipped action is the one taken (and what a demonstration records)."""
+    from metaworld.policies import ENV_POLICY_MAP  # noqa: PLC0415 — heavy import
+
+    policy = ENV_POLICY_MAP[task]()
+    return lambda state: np.clip(policy.get_action(state), low, high).astype(np.float32)
 
 
 def make_mt10(seed: int = 0):
