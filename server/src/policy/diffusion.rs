@@ -122,13 +122,15 @@ fn coef(values: impl Iterator<Item = f64>) -> Result<Tensor> {
     Tensor::from_vec(v, (n, 1, 1), &Device::Cpu)
 }
 
-/// The ε-prediction loss on clean plans `x0 (B, H, D)` with skill conditions `cond (B, S)`.
+/// The ε-prediction loss on clean plans `x0 (B, H, D)` with skill conditions `cond (B, S)`
+/// from current latents `obs (B, D)`.
 pub fn training_loss(
     unet: &TemporalUnet,
     schedule: &Schedule,
     cfg: &DiffusionConfig,
     x0: &Tensor,
     cond: &Tensor,
+    obs: &Tensor,
     rng: &mut Rng,
 ) -> Result<Tensor> {
     let (b, h, d) = x0.dims3()?;
@@ -151,7 +153,7 @@ pub fn training_loss(
         &Device::Cpu,
     )?;
     let mask = keep_mask(b, cfg.condition_dropout, rng, &Device::Cpu)?;
-    let out = unet.forward(&xt, &t, cond, &mask)?;
+    let out = unet.forward(&xt, &t, cond, &mask, obs)?;
     let target = match cfg.prediction {
         Prediction::Epsilon => &noise,
         Prediction::Sample => x0,
@@ -169,6 +171,7 @@ fn guided_eps(
     x: &Tensor,
     i: usize,
     cond: &Tensor,
+    obs: &Tensor,
 ) -> Result<Tensor> {
     let b = x.dim(0)?;
     let w = cfg.guidance_weight;
@@ -179,6 +182,7 @@ fn guided_eps(
             &t,
             cond,
             &Tensor::ones((b, 1), DType::F32, &Device::Cpu)?,
+            obs,
         );
     }
     let x2 = Tensor::cat(&[x, x], 0)?;
@@ -191,7 +195,8 @@ fn guided_eps(
         ],
         0,
     )?;
-    let eps = unet.forward(&x2, &t, &c2, &m)?;
+    // The null condition drops the skill only: both passes see the observation.
+    let eps = unet.forward(&x2, &t, &c2, &m, &Tensor::cat(&[obs, obs], 0)?)?;
     let (ec, eu) = (eps.narrow(0, 0, b)?, eps.narrow(0, b, b)?);
     // ε_u + w·(ε_c − ε_u) = w·ε_c + (1 − w)·ε_u
     (ec * w)? + (eu * (1.0 - w))?
@@ -205,8 +210,9 @@ fn denoised(
     x: &Tensor,
     i: usize,
     cond: &Tensor,
+    obs: &Tensor,
 ) -> Result<Tensor> {
-    let out = guided_eps(unet, cfg, x, i, cond)?;
+    let out = guided_eps(unet, cfg, x, i, cond, obs)?;
     let ab = schedule.alphas_cumprod[i];
     match cfg.prediction {
         Prediction::Epsilon => (x * (1.0 / ab).sqrt())? - (out * (1.0 / ab - 1.0).sqrt())?,
@@ -235,12 +241,14 @@ pub struct Denoiser<'a> {
     pub cfg: &'a DiffusionConfig,
 }
 
-/// Samples plans `(B, H, D)` that start at `current (B, D)`, conditioned on `cond (B, S)`.
+/// Samples plans `(B, H, D)` that start at `current (B, D)`, conditioned on `cond (B, S)` and
+/// the current latents `obs (B, D)` (`current` is the plan's index 0: zero for displacements).
 /// Sample b draws all its noise from `rngs[b]`, so a batch equals its samples run alone.
 pub fn sample(
     den: Denoiser<'_>,
     sampler: Sampler,
     cond: &Tensor,
+    obs: &Tensor,
     current: &Tensor,
     horizon: usize,
     rngs: &mut [&mut Rng],
@@ -264,7 +272,7 @@ pub fn sample(
         Sampler::Ddpm { .. } => {
             let idx = schedule.ddim_indices(sampler.steps(schedule.len()));
             for (j, &i) in idx.iter().enumerate() {
-                let x0 = clip(denoised(unet, cfg, schedule, &x, i, cond)?)?;
+                let x0 = clip(denoised(unet, cfg, schedule, &x, i, cond, obs)?)?;
                 let prev = idx.get(j + 1).copied();
                 let (c1, c2, log_var) = schedule.posterior(i, prev);
                 let mean = ((x0 * c1)? + (&x * c2)?)?;
@@ -280,7 +288,7 @@ pub fn sample(
             let idx = schedule.ddim_indices(steps);
             for (j, &i) in idx.iter().enumerate() {
                 let ab = schedule.alphas_cumprod[i];
-                let x0 = clip(denoised(unet, cfg, schedule, &x, i, cond)?)?;
+                let x0 = clip(denoised(unet, cfg, schedule, &x, i, cond, obs)?)?;
                 let ab_prev = idx.get(j + 1).map_or(1.0, |&p| schedule.alphas_cumprod[p]);
                 x = if ab_prev < 1.0 {
                     // ε re-derived from the clamped x̂₀ keeps the update on the data manifold.
@@ -368,6 +376,7 @@ mod tests {
                     sampler,
                     &cond,
                     &cur,
+                    &cur,
                     4,
                     &mut [&mut a, &mut b],
                 )?
@@ -393,16 +402,20 @@ mod tests {
         let cond = Tensor::from_vec(rng.normal_vec(8), (2, 4), &Device::Cpu)?;
         let t = Tensor::new(&[7u32, 7], &Device::Cpu)?;
         let ones = Tensor::ones((2, 1), DType::F32, &Device::Cpu)?;
-        let ec = unet.forward(&x, &t, &cond, &ones)?;
-        let eu = unet.forward(&x, &t, &cond, &ones.zeros_like()?)?;
+        let obs = Tensor::from_vec(rng.normal_vec(6), (2, 3), &Device::Cpu)?;
+        let ec = unet.forward(&x, &t, &cond, &ones, &obs)?;
+        let eu = unet.forward(&x, &t, &cond, &ones.zeros_like()?, &obs)?;
         let want = (&eu + ((&ec - &eu)? * 1.2)?)?;
-        let got = guided_eps(&unet, &cfg, &x, 7, &cond)?;
+        let got = guided_eps(&unet, &cfg, &x, 7, &cond, &obs)?;
         let err = (got - want)?.abs()?.max_all()?.to_scalar::<f32>()?;
         assert!(err < 1e-5, "{err}");
         // The null condition ignores the skill entirely.
         let other = Tensor::zeros((2, 4), DType::F32, &Device::Cpu)?;
-        let eu2 = unet.forward(&x, &t, &other, &ones.zeros_like()?)?;
+        let eu2 = unet.forward(&x, &t, &other, &ones.zeros_like()?, &obs)?;
         assert_eq!(eu.to_vec3::<f32>()?, eu2.to_vec3::<f32>()?);
+        // ... but not the observation.
+        let eu3 = unet.forward(&x, &t, &cond, &ones.zeros_like()?, &(&obs + 0.5)?)?;
+        assert_ne!(eu.to_vec3::<f32>()?, eu3.to_vec3::<f32>()?);
         Ok(())
     }
 }

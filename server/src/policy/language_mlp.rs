@@ -57,9 +57,7 @@ impl LanguageMlp {
 
     /// The skill-predictor inputs' language and newest history latent `(B, D)` → `(B, d_out)`.
     pub fn forward(&self, inputs: &SkillInputs) -> Result<Tensor> {
-        let c = inputs.states.dim(1)?;
-        let current = inputs.states.narrow(1, c - 1, 1)?.squeeze(1)?;
-        self.forward_parts(&inputs.lang, &inputs.lang_mask, &current)
+        self.forward_parts(&inputs.lang, &inputs.lang_mask, &inputs.current()?)
     }
 
     /// `lang (B, L, H)`, `mask (B, L)`, `latent (B, D)` → `(B, d_out)`.

@@ -62,6 +62,14 @@ pub struct SkillInputs {
     pub timesteps: Tensor,
 }
 
+impl SkillInputs {
+    /// The newest history slot, the current observation's latent `(B, latent_dim)`.
+    pub fn current(&self) -> Result<Tensor> {
+        let c = self.states.dim(1)?;
+        self.states.narrow(1, c - 1, 1)?.squeeze(1)
+    }
+}
+
 #[derive(Debug, Clone)]
 struct Block {
     ln1: LayerNorm,

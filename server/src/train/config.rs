@@ -37,6 +37,9 @@ pub struct TrainConfig {
     pub ema_start: u64,
     /// Steps between checkpoints (0 = only at the end).
     pub checkpoint_every: u64,
+    /// Also keep every checkpoint as `training/checkpoints/step-N/` (for choosing the best one
+    /// on validation episodes; `scripts/select_checkpoint.py`).
+    pub keep_checkpoints: bool,
     /// Steps between log lines.
     pub log_every: u64,
     /// Seed of initialisation, data order, noise and dropout.
@@ -60,6 +63,7 @@ impl Default for TrainConfig {
             ema_every: 10,
             ema_start: 2000,
             checkpoint_every: 2000,
+            keep_checkpoints: false,
             log_every: 50,
             seed: 0,
             include_failed: false,

@@ -70,3 +70,16 @@ pub(crate) fn save_all(
     std::fs::write(tdir.join("state.json"), serde_json::to_string(&st)?)?;
     Ok(())
 }
+
+/// Copies the checkpoint just written to `training/checkpoints/step-N/`.
+pub(crate) fn keep_checkpoint(out: &Path, step: u64) -> anyhow::Result<()> {
+    let dir = training_dir(out)
+        .join("checkpoints")
+        .join(format!("step-{step}"));
+    std::fs::create_dir_all(&dir)?;
+    for path in [checkpoint::config_path(out), checkpoint::weights_path(out)] {
+        let name = path.file_name().expect("checkpoint files have names");
+        std::fs::copy(&path, dir.join(name))?;
+    }
+    Ok(())
+}

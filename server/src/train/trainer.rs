@@ -11,7 +11,7 @@ use super::config::{TrainConfig, TrainFile, check_against_data};
 use super::dataset::Dataset;
 use super::latents::encode_episodes;
 use super::progress::Progress;
-use super::snapshot::{CheckpointMeta, TrainerState, save_all, training_dir};
+use super::snapshot::{CheckpointMeta, TrainerState, keep_checkpoint, save_all, training_dir};
 use crate::policy::checkpoint;
 use crate::policy::diffusion;
 use crate::policy::encoders::efficientnet;
@@ -265,6 +265,9 @@ pub fn train(job: &TrainJob, encoder: &LanguageEncoder) -> anyhow::Result<TrainS
             || step == tcfg.steps
         {
             save_all(&job.out, &meta, &store, &main_opt, &inv_opt, step, &rng)?;
+            if tcfg.keep_checkpoints {
+                keep_checkpoint(&job.out, step)?;
+            }
         }
     }
     progress.finish();
@@ -330,6 +333,7 @@ fn train_step(
         &cfg.diffusion,
         &batch.plans,
         &cond,
+        &batch.skill.current()?,
         rng,
     )?;
     let mut loss = (&diff * tcfg.diffusion_loss_weight)?;

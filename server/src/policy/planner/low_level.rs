@@ -66,6 +66,7 @@ impl LowLevel<'_> {
                     },
                     sampler,
                     &condition,
+                    &si.current()?,
                     &cur,
                     h,
                     &mut refs,

@@ -4,6 +4,8 @@
 //! mask `(B, 1)` → `ε̂ (B, H, D)`. The skill goes through Λ (the condition MLP); its output is
 //! multiplied by the mask (0 = the null condition of classifier-free guidance) and concatenated
 //! with the time embedding; every residual block adds a projection of that embedding.
+//! The current observation's latent `s (B, D)` reaches the network as `cfg.observation` says
+//! (never masked: guidance drops the skill, not the state; docs/method.md measures the choices).
 //! Departure from the paper: upsampling is nearest-neighbour ×2 + Conv1d(k3) instead of
 //! ConvTranspose1d(k4, s2), which has no backward in candle. Activations are `(B, L, C)`.
 
@@ -26,6 +28,23 @@ pub struct UNetConfig {
     pub kernel_size: usize,
     /// GroupNorm groups.
     pub groups: usize,
+    /// How the network sees the current observation's latent.
+    pub observation: ObservationInput,
+}
+
+/// How the U-Net sees the current latent. Plans are displacements from it (index 0 is always
+/// zero), so without it a plan could depend on the state only through the skill.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ObservationInput {
+    /// Not at all (the models shipped before the observation was given to the planner).
+    None,
+    /// An MLP of the latent, concatenated with the time and skill embeddings that every
+    /// residual block reads.
+    #[default]
+    Embedding,
+    /// The latent as extra input channels, repeated at every horizon position.
+    Channels,
 }
 
 impl Default for UNetConfig {
@@ -35,6 +54,7 @@ impl Default for UNetConfig {
             dim_mults: vec![1, 4, 8],
             kernel_size: 5,
             groups: 8,
+            observation: ObservationInput::default(),
         }
     }
 }
@@ -191,6 +211,9 @@ struct UpLevel {
 pub struct TemporalUnet {
     time_mlp: Mlp2,
     cond_mlp: Mlp2,
+    /// The current latent's embedding (`ObservationInput::Embedding` only).
+    obs_mlp: Option<Mlp2>,
+    observation: ObservationInput,
     downs: Vec<DownLevel>,
     mid1: ResidualBlock,
     mid2: ResidualBlock,
@@ -209,8 +232,16 @@ impl TemporalUnet {
         vb: VarBuilder,
     ) -> Result<Self> {
         let dim = cfg.dim;
-        let emb_dim = 2 * dim;
-        let mut chans = vec![transition_dim];
+        let (obs_mlp, emb_dim, in_dim) = match cfg.observation {
+            ObservationInput::None => (None, 2 * dim, transition_dim),
+            ObservationInput::Embedding => (
+                Some(Mlp2::new(transition_dim, dim * 4, dim, vb.pp("obs_mlp"))?),
+                3 * dim,
+                transition_dim,
+            ),
+            ObservationInput::Channels => (None, 2 * dim, 2 * transition_dim),
+        };
+        let mut chans = vec![in_dim];
         chans.extend(cfg.dim_mults.iter().map(|m| dim * m));
         let pairs: Vec<(usize, usize)> = chans.windows(2).map(|w| (w[0], w[1])).collect();
         let n = pairs.len();
@@ -253,25 +284,40 @@ impl TemporalUnet {
                 vb.pp("final_block"),
             )?,
             final_conv: Conv::new(chans[1], transition_dim, 1, (0, 0), vb.pp("final_conv"))?,
+            obs_mlp,
+            observation: cfg.observation,
             dim,
         })
     }
 
-    /// `x (B, H, D)`, `t (B,)` u32 step indices, `cond (B, cond_dim)`, `cond_mask (B, 1)` → `(B, H, D)`.
+    /// `x (B, H, D)`, `t (B,)` u32 step indices, `cond (B, cond_dim)`, `cond_mask (B, 1)`,
+    /// the current latent `obs (B, D)` → `(B, H, D)`.
     pub fn forward(
         &self,
         x: &Tensor,
         t: &Tensor,
         cond: &Tensor,
         cond_mask: &Tensor,
+        obs: &Tensor,
     ) -> Result<Tensor> {
-        // 1. embeddings: time ⊕ masked Λ(z)
+        // 1. embeddings: time ⊕ masked Λ(z) (⊕ the latent's embedding)
         let t_emb = self.time_mlp.forward(&sinusoidal_embedding(t, self.dim)?)?;
         let c_emb = self.cond_mlp.forward(cond)?.broadcast_mul(cond_mask)?;
+        let mut parts = vec![t_emb, c_emb];
+        if let Some(mlp) = &self.obs_mlp {
+            parts.push(mlp.forward(obs)?);
+        }
         // Every residual block reads mish(emb): computed once here.
-        let emb = mish(&Tensor::cat(&[t_emb, c_emb], D::Minus1)?)?; // (B, 2·dim)
+        let emb = mish(&Tensor::cat(&parts, D::Minus1)?)?; // (B, 2·dim or 3·dim)
         // 2. down path, keeping skips
-        let mut h = x.clone(); // (B, H, D): channels last throughout
+        let mut h = match self.observation {
+            ObservationInput::Channels => {
+                let (b, l, d) = x.dims3()?;
+                let repeated = obs.unsqueeze(1)?.broadcast_as((b, l, d))?;
+                Tensor::cat(&[x, &repeated], 2)? // (B, H, 2D)
+            }
+            ObservationInput::None | ObservationInput::Embedding => x.clone(), // (B, H, D)
+        }; // channels last throughout
         let mut skips = Vec::with_capacity(self.downs.len());
         for level in &self.downs {
             h = level.res2.forward(&level.res1.forward(&h, &emb)?, &emb)?;
@@ -321,6 +367,8 @@ impl TemporalUnet {
         Ok(Self {
             time_mlp: self.time_mlp.clone(),
             cond_mlp: self.cond_mlp.clone(),
+            obs_mlp: self.obs_mlp.clone(),
+            observation: self.observation,
             downs: self.downs.iter().map(down).collect::<Result<_>>()?,
             mid1: self.mid1.frozen(precision)?,
             mid2: self.mid2.frozen(precision)?,

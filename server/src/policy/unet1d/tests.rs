@@ -14,7 +14,8 @@ fn shapes_and_parameter_count_of_the_paper_network() -> Result<()> {
     let t = Tensor::new(&[0u32, 199], &Device::Cpu)?;
     let z = Tensor::zeros((2, 128), DType::F32, &Device::Cpu)?;
     let m = Tensor::ones((2, 1), DType::F32, &Device::Cpu)?;
-    assert_eq!(unet.forward(&x, &t, &z, &m)?.dims(), &[2, 8, 128]);
+    let obs = Tensor::zeros((2, 128), DType::F32, &Device::Cpu)?;
+    assert_eq!(unet.forward(&x, &t, &z, &m, &obs)?.dims(), &[2, 8, 128]);
     // The paper's U-Net has 59.82 M parameters with ConvTranspose1d(k4); ours uses k3 convs.
     let n = store.count(&[""]);
     assert!((55_000_000..62_000_000).contains(&n), "{n}");
@@ -24,10 +25,22 @@ fn shapes_and_parameter_count_of_the_paper_network() -> Result<()> {
 
 #[test]
 fn the_frozen_network_computes_the_same_function() -> Result<()> {
+    for observation in [
+        ObservationInput::None,
+        ObservationInput::Embedding,
+        ObservationInput::Channels,
+    ] {
+        frozen_matches(observation)?;
+    }
+    Ok(())
+}
+
+fn frozen_matches(observation: ObservationInput) -> Result<()> {
     let store = ParamStore::new(3);
     let cfg = UNetConfig {
         dim: 32,
         dim_mults: vec![1, 2, 4],
+        observation,
         ..Default::default()
     };
     let unet = TemporalUnet::new(39, 16, &cfg, store.var_builder())?;
@@ -36,14 +49,15 @@ fn the_frozen_network_computes_the_same_function() -> Result<()> {
     let z = Tensor::from_vec(rng.normal_vec(3 * 16), (3, 16), &Device::Cpu)?;
     let t = Tensor::new(&[0u32, 17, 199], &Device::Cpu)?;
     let m = Tensor::new(&[[1f32], [0.], [1.]], &Device::Cpu)?;
-    let want = unet.forward(&x, &t, &z, &m)?;
+    let obs = Tensor::from_vec(rng.normal_vec(3 * 39), (3, 39), &Device::Cpu)?;
+    let want = unet.forward(&x, &t, &z, &m, &obs)?;
     let scale = want.abs()?.max_all()?.to_scalar::<f32>()?;
     for (precision, tol) in [(WeightPrecision::F32, 1e-4), (WeightPrecision::Bf16, 2e-2)] {
-        let got = unet.frozen(precision)?.forward(&x, &t, &z, &m)?;
+        let got = unet.frozen(precision)?.forward(&x, &t, &z, &m, &obs)?;
         let err = (got - &want)?.abs()?.max_all()?.to_scalar::<f32>()?;
         assert!(
             err <= tol * scale,
-            "{precision:?}: max error {err} (output scale {scale})"
+            "{observation:?} {precision:?}: max error {err} (output scale {scale})"
         );
     }
     let (macs, bytes) = unet.frozen(WeightPrecision::F32)?.cost_per_sample(8);
@@ -57,10 +71,18 @@ fn the_frozen_network_computes_the_same_function() -> Result<()> {
 #[test]
 fn gradients_match_finite_differences_on_a_batch() -> Result<()> {
     // candle's own conv1d gets the weight gradient wrong for B > 1; ours must not.
+    for observation in [ObservationInput::Embedding, ObservationInput::Channels] {
+        gradients_match(observation)?;
+    }
+    Ok(())
+}
+
+fn gradients_match(observation: ObservationInput) -> Result<()> {
     let store = ParamStore::new(0);
     let cfg = UNetConfig {
         dim: 16,
         dim_mults: vec![1, 2],
+        observation,
         ..Default::default()
     };
     let unet = TemporalUnet::new(2, 4, &cfg, store.var_builder())?;
@@ -70,14 +92,15 @@ fn gradients_match_finite_differences_on_a_batch() -> Result<()> {
     let z = Tensor::from_vec(rng.normal_vec(12), (3, 4), &Device::Cpu)?;
     let t = Tensor::new(&[1u32, 5, 9], &Device::Cpu)?;
     let m = Tensor::ones((3, 1), DType::F32, &Device::Cpu)?;
+    let obs = Tensor::from_vec(rng.normal_vec(3 * 2), (3, 2), &Device::Cpu)?;
     let loss = || {
-        unet.forward(&x, &t, &z, &m)?
+        unet.forward(&x, &t, &z, &m, &obs)?
             .mul(&r)?
             .sum_all()?
             .to_scalar::<f32>()
     };
     let grads = unet
-        .forward(&x, &t, &z, &m)?
+        .forward(&x, &t, &z, &m, &obs)?
         .mul(&r)?
         .sum_all()?
         .backward()?;
@@ -101,6 +124,6 @@ fn gradients_match_finite_differences_on_a_batch() -> Result<()> {
             bad.push(format!("{name}: {g} vs {num}"));
         }
     }
-    assert!(bad.is_empty(), "{bad:#?}");
+    assert!(bad.is_empty(), "{observation:?}: {bad:#?}");
     Ok(())
 }
