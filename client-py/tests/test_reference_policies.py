@@ -5,6 +5,7 @@ server path goes through the same runner (here with a stand-in client)."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
@@ -60,7 +61,7 @@ def test_mt10_random_cli(no_server, eval_benchmark, tmp_path):
                               "--seeds", "0", "--workers", "1", "--out", str(out)]) == 0
         r = _results(out)
         assert r["policy"] == "random" and r["config"]["policy"] == "random" and r["config"]["server"] is None
-        assert "server" not in r and "skills_by_word" not in r
+        assert "server" not in r and "skills_by_word" not in r and "skills" not in r
         assert r["protocol"]["observation"] == {"kind": "state", "shape": [39], "camera": None}
         assert (out / "success.png").read_bytes()[:8] == PNG and not (out / "skills.png").exists()
         (e,) = r["episodes"]
@@ -75,7 +76,8 @@ def test_mt10_expert(no_server, eval_benchmark, tmp_path):
     tasks = ("reach-v3", "drawer-open-v3")
     r = evaluate_mt10(EvalConfig(server=None, policy="expert", episodes=2, seeds=(0,), tasks=tasks,
                                  workers=1, out=tmp_path))
-    assert _results(tmp_path)["policy"] == "expert" and "server" not in r and "skills_by_word" not in r
+    assert _results(tmp_path)["policy"] == "expert"
+    assert "server" not in r and "skills_by_word" not in r and "skills" not in r
     assert r["overall"]["successes"] >= 3, r["tasks"]  # the scripted experts solve these
     assert [(e["task"], e["variation"]) for e in r["episodes"]] == [(t, i) for t in tasks for i in (0, 1)]
     assert all(e["steps"] < 500 for e in r["episodes"] if e["success"])
@@ -88,7 +90,7 @@ def test_lorel_random(no_server, tmp_path):
     assert cli.eval_main([*argv, "--out", str(tmp_path / "a")]) == 0
     assert cli.eval_main([*argv, "--out", str(tmp_path / "b")]) == 0
     r = _results(tmp_path / "a")
-    assert r["policy"] == "random" and "server" not in r and "skills_by_word" not in r
+    assert r["policy"] == "random" and "server" not in r and "skills_by_word" not in r and "skills" not in r
     assert r["config"]["expert"] is False and r["tasks"]["open drawer"]["n"] == 2
     assert set(r["rephrase"]["categories"]) == {"seen", "unseen noun"}
     assert all(e["steps"] <= 20 and e["skills"] == [] for e in r["episodes"])
@@ -134,7 +136,7 @@ class _FakeEpisode:
                                replanned=t % 2 == 0)
 
 
-def test_mt10_server_path(monkeypatch, eval_benchmark, tmp_path):
+def test_mt10_server_path(monkeypatch, eval_benchmark, tmp_path, capsys):
     """The server policy goes through the same runner and keeps its results and figures."""
     info = PolicyInfo(model_id="fake", checkpoint_sha256="0" * 64, observation_kind="state",
                       observation_shape=(39,), action_dim=4, action_low=None, action_high=None, horizon=4,
@@ -155,4 +157,14 @@ def test_mt10_server_path(monkeypatch, eval_benchmark, tmp_path):
     assert e["replan_steps"] == [0, 2, 4] and e["skills"] == [0, 1, 2]
     assert seeds == [MT10_TASKS.index("push-v3") * 1000]
     assert r["skills_by_word"]["codes_used"] == 3
+    sk = r["skills"]  # one task, codes 0, 1, 2 once each: all used, nothing said about the task
+    assert sk["codes_used"] == 3 and sk["num_codes"] == 3 and sk["replans"] == 3
+    assert sk["share_per_code"] == {str(k): pytest.approx(1 / 3) for k in range(3)}
+    assert sk["task_code_nmi"] == 0.0 and sk["per_task"]["push-v3"]["replans"] == 3
+    assert "skills: 3 of 3 codes used, task–code NMI 0.00" in capsys.readouterr().out
+    assert json.loads((tmp_path / "results.json").read_text())["skills"] == sk
     assert (tmp_path / "skills.png").read_bytes()[:8] == PNG
+    monkeypatch.setattr(eval_common, "server_info", lambda address: replace(info, num_skills=0))
+    r = evaluate_mt10(EvalConfig(server="fake:1", episodes=1, seeds=(0,), tasks=("push-v3",), workers=1,
+                                 max_steps=2, out=tmp_path))
+    assert r["skills"] is None and "skills:" not in capsys.readouterr().out  # a model without skills

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from skilldiffuser_client.client import PolicyInfo
-from skilldiffuser_client.evaluate import _observation, format_table, summarise
+from skilldiffuser_client.eval_common import check_observation
+from skilldiffuser_client.evaluate import format_table, summarise
 from skilldiffuser_client.plots import instruction_words, skill_heatmap, skill_word_matrix, success_bar_chart
 from skilldiffuser_client.stats import wilson_interval
 
@@ -80,6 +81,10 @@ def _info(kind: str, shape: tuple[int, ...], action_dim: int = 4) -> PolicyInfo:
                       action_low=-np.ones(action_dim, np.float32),
                       action_high=np.ones(action_dim, np.float32), horizon=4, replan_every=3, num_skills=8,
                       training_instructions=[], raw=None)
+
+
+def _observation(info: PolicyInfo, address: str) -> tuple[str, int]:
+    return check_observation(info, address, "MT10", (39,), 4)
 
 
 def test_observation_kind_check():

@@ -1,7 +1,8 @@
 """What the evaluations share (``skilldiffuser-eval mt10 | lorel | lorel-compose``): the policy
 choice (:data:`POLICIES`: the served model, uniform random actions or the suite's scripted
 experts), the server check, per-process connections, the episode runner over worker processes,
-summaries with Wilson intervals, the text table and the output files (results.json and the figures).
+summaries with Wilson intervals, the text table, the skill numbers and the output files
+(results.json and the figures).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .client import PolicyClient, PolicyInfo
+from .skill_stats import format_skills, skill_stats
 from .stats import wilson_interval
 
 POLICIES = ("server", "random", "expert")
@@ -163,13 +165,22 @@ def policy_json(policy: str, info: PolicyInfo | None, address: str | None) -> di
 
 
 def skills_json(records: list[dict], info: PolicyInfo | None) -> dict:
-    """results.json's ``skills_by_word`` (the heatmap's matrix) for a served model; nothing for the
-    reference policies, which choose no skills."""
+    """results.json's ``skills_by_word`` (the heatmap's matrix) and ``skills`` (codes used, share
+    per code, task/instruction–code NMI: :func:`.skill_stats.skill_stats`; null for a model
+    without skills) for a served model; nothing for the reference policies, which choose no skills."""
     if info is None:
         return {}
     from .plots import skill_word_matrix  # noqa: PLC0415 — plots imports matplotlib lazily
 
-    return dict(skills_by_word=skill_word_matrix(records, info.num_skills))
+    return dict(skills_by_word=skill_word_matrix(records, info.num_skills),
+                skills=skill_stats(records, info.num_skills))
+
+
+def print_skills(results: Mapping) -> None:
+    """Prints the summary line of results.json's ``skills`` (:func:`.skill_stats.format_skills`),
+    if the served model has skills."""
+    if results.get("skills"):
+        print(format_skills(results["skills"]))
 
 
 def run_jobs(fn: Callable[[Any], dict], jobs: Sequence, workers: int, desc: str) -> list[dict]:

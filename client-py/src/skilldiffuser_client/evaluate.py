@@ -36,6 +36,7 @@ from .eval_common import (
     format_table,
     policy_json,
     policy_setup,
+    print_skills,
     run_jobs,
     skills_json,
     summarise,
@@ -191,7 +192,9 @@ def evaluate_mt10(cfg: EvalConfig) -> dict:
     The results hold ``config``, ``protocol``, ``policy``, for the server ``server`` (model_id,
     checkpoint_sha256, …), ``tasks`` (per task: n, successes, rate, ci, mean_steps, per_seed
     rates), ``overall``, ``instructions`` (per task and instruction, when ``cfg.instructions`` is
-    given), for the server ``skills_by_word`` (the heatmap's matrix) and ``episodes`` (every
+    given), for the server ``skills_by_word`` (the heatmap's matrix) and ``skills`` (codes used,
+    share per code, task/instruction–code NMI, per task; null for a model without skills; the
+    summary line is printed after the table), and ``episodes`` (every
     episode's record: task, instruction, seed, variation, success, steps, the skills chosen at
     replanning steps — none for the references).
     """
@@ -224,6 +227,7 @@ def evaluate_mt10(cfg: EvalConfig) -> dict:
     )
 
     print(format_table(results))
+    print_skills(results)
     write_outputs(results, cfg.out, records, info.num_skills if info else None,
                   {"success.png": (results, f"MT10 success rates — {name}")})
     return results

@@ -44,6 +44,7 @@ from .eval_common import (
     pct,
     policy_json,
     policy_setup,
+    print_skills,
     run_jobs,
     skills_json,
     state_act,
@@ -225,7 +226,8 @@ def evaluate_lorel(cfg: LorelEvalConfig) -> dict:
 
     The results hold ``config``, ``protocol``, ``policy``, for the server ``server``, ``tasks``,
     ``overall``, ``instructions`` (per task and instruction; duplicates pooled), for ``lorel``
-    ``rephrase`` (``categories``, ``average``), for the server ``skills_by_word``, and ``episodes``.
+    ``rephrase`` (``categories``, ``average``), for the server ``skills_by_word`` and ``skills``
+    (codes used, task/instruction–code NMI, …; null without skills), and ``episodes``.
     """
     if cfg.repeats < 1 or not cfg.seeds or (cfg.max_steps is not None and cfg.max_steps < 1):
         raise ValueError("need repeats >= 1, at least one seed and max_steps >= 1")
@@ -274,6 +276,7 @@ def evaluate_lorel(cfg: LorelEvalConfig) -> dict:
         per = results["rephrase"]
         charts["rephrase.png"] = (dict(tasks=per["categories"], overall=dict(rate=per["average"])),
                                   f"LOReL rephrasings — {name}")
+    print_skills(results)
     write_outputs(results, cfg.out, records, info.num_skills if info else None, charts)
     return results
 

@@ -15,6 +15,8 @@ from collections.abc import Iterable, Mapping
 
 import numpy as np
 
+from .skill_stats import skill_stats
+
 # Function words dropped from the heatmap's columns: they carry no task meaning.
 STOPWORDS = frozenset({
     "a", "an", "the", "to", "of", "and", "or", "with", "from", "into", "onto", "in", "on", "at",
@@ -126,7 +128,9 @@ def skill_heatmap(records: Iterable[Mapping], path: str | pathlib.Path,
                   num_skills: int | None = None) -> pathlib.Path:
     """The interpretability figure: rows are skill indices, columns the words of the instructions
     (see :func:`skill_word_matrix`), a cell the share of replanning steps that chose skill k in the
-    episodes whose instruction contains the word. Writes a PNG to ``path`` and returns it.
+    episodes whose instruction contains the word; the title gives the replans, the codes used and
+    (for records with tasks) the task– and instruction–code NMI (:mod:`.skill_stats`). Writes a
+    PNG to ``path`` and returns it.
     """
     path = pathlib.Path(path)
     records = list(records)
@@ -155,8 +159,13 @@ def skill_heatmap(records: Iterable[Mapping], path: str | pathlib.Path,
     ax.set_xlabel("instruction word")
     ax.set_ylabel("skill index")
     n_rep = sum(len(r["skills"]) for r in records)
-    ax.set_title(f"Skills chosen per instruction word ({n_rep} replans; "
-                 f"{m['codes_used']} of {len(skills)} codes used)")
+    title = (f"Skills chosen per instruction word ({n_rep} replans; "
+             f"{m['codes_used']} of {len(skills)} codes used)")
+    st = skill_stats(records, num_skills) if records and all("task" in r for r in records) else None
+    if st is not None:
+        title += (f"\ntask–code NMI {st['task_code_nmi']:.2f}, "
+                  f"instruction–code NMI {st['instruction_code_nmi']:.2f}")
+    ax.set_title(title)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, format="png", dpi=120)
