@@ -5,10 +5,12 @@
 //! - [`train`]: the dataset reader and the training loop behind `skilldiffuser train`.
 //! - [`serve`]: the gRPC policy server behind `skilldiffuser serve`.
 //! - [`bench`]: the replan timings behind `skilldiffuser bench`.
+//! - [`probe`]: the instruction-sensitivity probe behind `skilldiffuser probe-skills`.
 
 pub mod bench;
 pub mod bench_serve;
 pub mod policy;
+pub mod probe;
 pub mod serve;
 pub mod train;
 

@@ -110,6 +110,16 @@ impl VectorQuantizer {
         d.argmin(D::Minus1)?.to_vec1::<u32>()
     }
 
+    /// `z (B, skill_dim)` in the codebook's space `(B, code_dim)`, where codes are chosen.
+    pub fn project(&self, z: &Tensor) -> Result<Tensor> {
+        self.project_in.forward(z)
+    }
+
+    /// The nearest code of each row of `x (B, code_dim)` (a projected skill).
+    pub fn codes_of(&self, x: &Tensor) -> Result<Vec<u32>> {
+        self.nearest(x)
+    }
+
     /// Quantises `z (B, skill_dim)`. In training the result is straight-through and the
     /// codebook is k-means initialised on the first call.
     pub fn forward(&self, z: &Tensor, train: bool, rng: &mut Rng) -> Result<VqOutput> {

@@ -10,6 +10,7 @@
 //! seeded stream, so a batch gives the same plans as its episodes run one by one.
 
 mod low_level;
+mod skills;
 
 use super::diffusion::Sampler;
 use super::encoders::ObservationBatch;
@@ -22,6 +23,8 @@ use low_level::LowLevel;
 use std::collections::VecDeque;
 use std::sync::Arc;
 use std::time::Instant;
+
+pub use skills::{SkillPrediction, predict_skills};
 
 /// A plan the episode is following.
 #[derive(Debug, Clone, PartialEq)]
