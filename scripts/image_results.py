@@ -1,9 +1,12 @@
-"""The visual-only comparison behind docs/images.md and the README: our methods and baselines
-side by side with the paper's numbers, from the evaluation results already on disk.
+"""The comparisons behind the README, docs/images.md and the model cards: our methods, their
+baselines and the reference policies side by side with the paper's numbers, from the evaluation
+results already on disk.
 
-    python3 scripts/image_results.py [--results docs/results] [--out docs/results/images]
+    python3 scripts/image_results.py [--set images|state] [--results docs/results] [--out DIR]
 
-Reads ``<results>/<run>/results.json`` for the runs below (missing runs are skipped) and writes
+``--set images`` (default; out: docs/results/images) compares the visual-only runs, ``--set
+state`` (out: docs/results/state) the state runs beside a random policy and the scripted experts
+on the same starts. Reads ``<results>/<run>/results.json`` for the set's runs (missing runs are skipped) and writes
 ``<out>/summary.json``, ``<out>/summary.md`` and ``<out>/comparison.png`` (per-task success with
 95% Wilson intervals, one bar per run, and the paper's averages as dashed lines).
 """
@@ -14,8 +17,8 @@ import argparse
 import json
 from pathlib import Path
 
-# (suite, run directory, label)
-RUNS = [
+# (suite, run directory, label) per comparison set
+RUNS = {"images": [
     ("mt10", "mt10-image", "SkillDiffuser (EfficientNet + PCA)"),
     ("mt10", "mt10-image-dead-code", "SkillDiffuser + dead-code restarts"),
     ("mt10", "mt10-image-lang-diffuser", "Lang Diffuser"),
@@ -26,9 +29,21 @@ RUNS = [
     ("lorel", "lorel-image-cnn", "SkillDiffuser (LOReL CNN, trained)"),
     ("lorel", "lorel-image-lang-diffuser", "Lang Diffuser"),
     ("lorel", "lorel-state", "SkillDiffuser, state (reference)"),
-]
+], "state": [
+    ("mt10", "mt10-state", "SkillDiffuser"),
+    ("mt10", "mt10-state-lang-diffuser", "Lang Diffuser"),
+    ("mt10", "mt10-state-flat-bc", "flat BC"),
+    ("mt10", "mt10-ref-random", "random policy"),
+    ("mt10", "mt10-ref-expert", "scripted experts"),
+    ("lorel", "lorel-state", "SkillDiffuser"),
+    ("lorel", "lorel-state-lang-diffuser", "Lang Diffuser"),
+    ("lorel", "lorel-state-flat-bc", "flat BC"),
+    ("lorel", "lorel-ref-random", "random policy"),
+    ("lorel", "lorel-ref-expert", "scripted experts"),
+]}
+TITLE = {"images": "visual-only", "state": "state observations"}
 # Where each LOReL run's composition results are (default: ``<run>-compose``).
-COMPOSE = {"lorel-state": "lorel-compose-state"}
+COMPOSE = {"lorel-state": "lorel-state-compose"}
 # The paper's visual-only results (Tables 1-3): MT10 average; LOReL task-wise, rephrasal-wise, compositions.
 PAPER = {
     "mt10": {"SkillDiffuser": 23.3, "Lang Diffuser": 16.7, "LISA": 13.8, "Flat R3M": 13.3},
@@ -41,27 +56,30 @@ def _pct(x: float) -> float:
 
 
 def _codes_used(r: dict) -> int | None:
-    """Skills chosen at least once (None for models without skills)."""
-    if not r["server"]["num_skills"]:
+    """Skills chosen at least once (None for models without skills and reference policies)."""
+    if not r.get("server", {}).get("num_skills"):
         return None
     m = r.get("skills_by_word", {})
     return m.get("codes_used", sum(1 for row in m.get("counts", []) if sum(row) > 0))
 
 
-def summarise(results: Path) -> dict:
-    out: dict = {"mt10": [], "lorel": [], "paper": PAPER}
-    for suite, run, label in RUNS:
+def summarise(results: Path, which: str = "images") -> dict:
+    out: dict = {"set": which, "mt10": [], "lorel": [], "paper": PAPER}
+    for suite, run, label in RUNS[which]:
         f = results / run / "results.json"
         if not f.exists():
             continue
         r = json.loads(f.read_text())
         o = r["overall"]
-        row = {"run": run, "label": label, "planner": r["server"].get("planner", "skill_diffuser"),
-                   "encoder": r["server"].get("observation_encoder", ""), "episodes": o["n"],
+        server = r.get("server", {})
+        row = {"run": run, "label": label, "policy": r.get("policy", "server"),
+                   "planner": server.get("planner", "skill_diffuser") if server else None,
+                   "encoder": server.get("observation_encoder", ""), "episodes": o["n"],
                    "seeds": sorted(o.get("per_seed", {})), "average": _pct(o["rate"]),
                    "ci": [_pct(c) for c in o["ci"]],
                    "tasks": {t: _pct(v["rate"]) for t, v in r["tasks"].items()},
-                   "codes_used": _codes_used(r), "num_skills": r["server"]["num_skills"]}
+                   "codes_used": _codes_used(r), "num_skills": server.get("num_skills", 0),
+                   "skills": r.get("skills")}
         if suite == "lorel":
             row["rephrasals"] = {c: _pct(v["rate"]) for c, v in r["rephrase"]["categories"].items()}
             row["rephrasal_average"] = _pct(r["rephrase"]["average"])
@@ -74,18 +92,22 @@ def summarise(results: Path) -> dict:
 
 
 def markdown(s: dict) -> str:
-    lines = ["## MT10, visual-only (average of per-task rates, 95% CI)", "",
+    kind = TITLE[s.get("set", "images")]
+    lines = [f"## MT10, {kind} (average of per-task rates, 95% CI)", "",
              "| run | episodes (seeds) | average | 95% CI | codes used |", "|---|---|---|---|---|"]
     for r in s["mt10"]:
         lines.append(f"| {r['label']} | {r['episodes']} ({len(r['seeds'])}) | **{r['average']}%** | "
                      f"[{r['ci'][0]}, {r['ci'][1]}] | {r['codes_used'] if r['codes_used'] is not None else '–'} |")
-    lines += ["", "Paper (R3M features): " + ", ".join(f"{k} {v}%" for k, v in PAPER["mt10"].items()), ""]
+    images = s.get("set", "images") == "images"  # the paper's numbers are for images
+    if images:
+        lines += ["", "Paper (R3M features): " + ", ".join(f"{k} {v}%" for k, v in PAPER["mt10"].items())]
+    lines.append("")
     if s["mt10"]:
         tasks = list(s["mt10"][0]["tasks"])
         lines += ["| task | " + " | ".join(r["label"] for r in s["mt10"]) + " |",
                   "|---|" + "---|" * len(s["mt10"])]
         lines += [f"| {t} | " + " | ".join(f"{r['tasks'].get(t, '–')}%" for r in s["mt10"]) + " |" for t in tasks]
-    lines += ["", "## LOReL-style, visual-only", "",
+    lines += ["", f"## LOReL-style, {kind}", "",
               "| run | episodes (seeds) | task average | 95% CI (pooled) | rephrasal average | compositions | codes used |",
               "|---|---|---|---|---|---|---|"]
     for r in s["lorel"]:
@@ -126,11 +148,12 @@ def plot(s: dict, path: Path) -> None:
         for i, r in enumerate(runs):
             v = [r["tasks"].get(t, 0.0) for t in tasks[:-1]] + [r["average"]]
             ax.bar(x + (i - (len(runs) - 1) / 2) * w, v, w, label=f"{r['label']} ({r['average']}%)")
-        ax.axhline(paper, ls="--", c="k", lw=1, label=f"paper SkillDiffuser ({paper}%)")
+        if s["set"] == "images":  # the paper's numbers are for image observations
+            ax.axhline(paper, ls="--", c="k", lw=1, label=f"paper SkillDiffuser ({paper}%)")
         ax.set_xticks(x, tasks, rotation=20, ha="right", fontsize=8)
         ax.set_ylabel("success %")
         ax.set_ylim(0, 135)  # room for the legend above the bars
-        ax.set_title(f"{'MT10' if suite == 'mt10' else 'LOReL-style'}, visual-only: per-task success")
+        ax.set_title(f"{'MT10' if suite == 'mt10' else 'LOReL-style'}, {TITLE[s['set']]}: per-task success")
         ax.legend(fontsize=7, ncol=3, loc="upper center")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -140,9 +163,11 @@ def plot(s: dict, path: Path) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--results", type=Path, default=Path("docs/results"))
-    ap.add_argument("--out", type=Path, default=Path("docs/results/images"))
+    ap.add_argument("--set", choices=sorted(RUNS), default="images", dest="which")
+    ap.add_argument("--out", type=Path, default=None, help="default: docs/results/<set>")
     a = ap.parse_args()
-    s = summarise(a.results)
+    a.out = a.out or Path("docs/results") / a.which
+    s = summarise(a.results, a.which)
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "summary.json").write_text(json.dumps(s, indent=1))
     (a.out / "summary.md").write_text(markdown(s))

@@ -18,6 +18,7 @@ use anyhow::{Context, bail};
 use candle_core::{Device, Tensor};
 use serde::Serialize;
 use std::collections::HashMap;
+use std::io::Write;
 use std::path::PathBuf;
 
 /// `skilldiffuser probe-skills`.
@@ -134,9 +135,9 @@ pub fn probe(
 fn spread(rows: &[Vec<f32>]) -> f64 {
     let norm = |v: &[f32]| v.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
     let (mut d, mut pairs) = (0.0, 0usize);
-    for i in 0..rows.len() {
-        for j in i + 1..rows.len() {
-            let diff: Vec<f32> = rows[i].iter().zip(&rows[j]).map(|(a, b)| a - b).collect();
+    for (i, a) in rows.iter().enumerate() {
+        for b in &rows[i + 1..] {
+            let diff: Vec<f32> = a.iter().zip(b).map(|(x, y)| x - y).collect();
             d += norm(&diff);
             pairs += 1;
         }
@@ -269,7 +270,10 @@ pub fn run(a: &ProbeArgs) -> anyhow::Result<()> {
     };
     let histories = dataset_histories(&model, &ds, a.histories, a.seed)?;
     let r = probe(&model, &enc, &histories, &instructions)?;
-    println!(
+    // writeln! rather than println!: a closed pipe (`| head`) is an error to report, not a panic.
+    let mut out = std::io::stdout().lock();
+    writeln!(
+        out,
         "{} histories × {} instructions: sensitivity {:.3} (code space {:.3}); the code changes with the instruction in {:.0}% of histories ({:.2} codes per history); {} codes used; instruction–code NMI {:.3}",
         r.histories,
         r.instructions.len(),
@@ -279,9 +283,9 @@ pub fn run(a: &ProbeArgs) -> anyhow::Result<()> {
         r.codes_per_history,
         r.codes_used,
         r.instruction_code_nmi
-    );
+    )?;
     for (s, code, share) in &r.per_instruction {
-        println!("  code {code:>3} ({:>3.0}%)  {s}", 100.0 * share);
+        writeln!(out, "  code {code:>3} ({:>3.0}%)  {s}", 100.0 * share)?;
     }
     if let Some(p) = &a.json {
         std::fs::write(p, serde_json::to_string_pretty(&r)? + "\n")?;

@@ -5,9 +5,9 @@
 //! (normalised) action. Both read the same frozen language tokens and latents as SkillDiffuser,
 //! so the comparison isolates the skill abstraction (docs/images.md).
 
-use super::layers::Mlp2;
+use super::layers::{Mlp2, masked_mean};
 use super::skill_predictor::SkillInputs;
-use candle_core::{D, DType, Module, Result, Tensor};
+use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
@@ -62,11 +62,7 @@ impl LanguageMlp {
 
     /// `lang (B, L, H)`, `mask (B, L)`, `latent (B, D)` → `(B, d_out)`.
     pub fn forward_parts(&self, lang: &Tensor, mask: &Tensor, latent: &Tensor) -> Result<Tensor> {
-        let m = mask.to_dtype(DType::F32)?.unsqueeze(D::Minus1)?;
-        let pooled = lang
-            .broadcast_mul(&m)?
-            .sum(1)?
-            .broadcast_div(&m.sum(1)?.clamp(1f32, f32::MAX)?)?;
+        let pooled = masked_mean(lang, mask)?;
         self.mlp.forward(&Tensor::cat(&[&pooled, latent], 1)?)
     }
 }

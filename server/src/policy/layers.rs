@@ -42,6 +42,17 @@ pub fn mish(xs: &Tensor) -> Result<Tensor> {
     xs * softplus.tanh()?
 }
 
+/// Mean over the real tokens: `tokens (B, L, H)`, `mask (B, L)` (1 = real) → `(B, H)`.
+pub fn masked_mean(tokens: &Tensor, mask: &Tensor) -> Result<Tensor> {
+    let m = mask
+        .to_dtype(candle_core::DType::F32)?
+        .unsqueeze(D::Minus1)?;
+    tokens
+        .broadcast_mul(&m)?
+        .sum(1)?
+        .broadcast_div(&m.sum(1)?.clamp(1f32, f32::MAX)?)
+}
+
 /// Inverted dropout with a mask drawn from our seeded generator (candle's CPU RNG is unseeded).
 pub fn dropout(xs: &Tensor, p: f64, rng: &mut Rng) -> Result<Tensor> {
     if p <= 0.0 {

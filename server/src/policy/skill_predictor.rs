@@ -4,7 +4,7 @@
 //! padding masked) → `ln_f` → head on the last (current) state token → continuous skill z̃.
 //! Unlike the public code, padded language tokens and padded history slots are masked out.
 
-use super::layers::{LayerNorm, dropout};
+use super::layers::{LayerNorm, dropout, masked_mean};
 use super::rng::Rng;
 use candle_core::{D, DType, Module, Result, Tensor};
 use candle_nn::{Embedding, Linear, VarBuilder};
@@ -30,6 +30,9 @@ pub struct SkillPredictorConfig {
     pub max_timestep: usize,
     /// Size of the continuous skill vector z̃ (the codebook projects it to its code size).
     pub skill_dim: usize,
+    /// Add a linear read-out of the mean language token to z̃, so the instruction reaches the
+    /// skill directly and the history adds to it (docs/method.md measures it; off = the paper).
+    pub language_skip: bool,
 }
 
 impl Default for SkillPredictorConfig {
@@ -43,6 +46,7 @@ impl Default for SkillPredictorConfig {
             context: 8,
             max_timestep: 200,
             skill_dim: 128,
+            language_skip: false,
         }
     }
 }
@@ -150,6 +154,10 @@ pub struct SkillPredictor {
     blocks: Vec<Block>,
     ln_f: LayerNorm,
     head: Linear,
+    /// `language_skip`: mean language token → LayerNorm → skill. The norm puts the instruction
+    /// on the scale of the transformer's (LayerNorm'd) read-out from the first step, so the
+    /// codebook's k-means initialisation sees instructions apart, not only states.
+    lang_skip: Option<(LayerNorm, Linear)>,
     cfg: SkillPredictorConfig,
 }
 
@@ -183,6 +191,14 @@ impl SkillPredictor {
             blocks,
             ln_f: LayerNorm::new(cfg.dim, 1e-5, vb.pp("ln_f"))?,
             head: candle_nn::linear(cfg.dim, cfg.skill_dim, vb.pp("head"))?,
+            lang_skip: if cfg.language_skip {
+                Some((
+                    LayerNorm::new(lang_dim, 1e-5, vb.pp("lang_skip_ln"))?,
+                    candle_nn::linear(lang_dim, cfg.skill_dim, vb.pp("lang_skip"))?,
+                ))
+            } else {
+                None
+            },
             cfg: cfg.clone(),
         })
     }
@@ -221,7 +237,13 @@ impl SkillPredictor {
         // 4. read the current step
         let last = self.ln_f.forward(&xs.narrow(1, s - 1, 1)?.squeeze(1)?)?;
         let _ = b;
-        self.head.forward(&last)
+        let z = self.head.forward(&last)?;
+        match &self.lang_skip {
+            Some((ln, skip)) => {
+                z + skip.forward(&ln.forward(&masked_mean(&inp.lang, &inp.lang_mask)?)?)?
+            }
+            None => Ok(z),
+        }
     }
 }
 
@@ -247,12 +269,18 @@ mod tests {
 
     #[test]
     fn padding_is_masked_out() -> Result<()> {
+        padding_is_masked_out_with(false)?;
+        padding_is_masked_out_with(true) // the language skip pools real tokens only
+    }
+
+    fn padding_is_masked_out_with(language_skip: bool) -> Result<()> {
         let store = ParamStore::new(0);
         let cfg = SkillPredictorConfig {
             dim: 16,
             heads: 4,
             mlp_dim: 32,
             context: 3,
+            language_skip,
             ..Default::default()
         };
         let sp = SkillPredictor::new(6, 4, &cfg, store.var_builder())?;
