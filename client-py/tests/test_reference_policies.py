@@ -34,9 +34,9 @@ def _results(out) -> dict:
     return json.loads((out / "results.json").read_text())
 
 
-def _random_acts(seed: int, episode_seed: int, n: int = 5) -> np.ndarray:
+def _random_acts(seed: int, episode_seed: int, n: int = 5, instruction: str = "x") -> np.ndarray:
     low, high = -np.ones(4, dtype=np.float32), np.full(4, 2.0, dtype=np.float32)
-    with episode_policy("random", server=None, instruction="x", seed=seed, episode_seed=episode_seed,
+    with episode_policy("random", server=None, instruction=instruction, seed=seed, episode_seed=episode_seed,
                         low=low, high=high, expert=lambda: None) as act:
         acts = [act(None, None) for _ in range(n)]
     assert all(skill is None for _, skill in acts)
@@ -49,6 +49,8 @@ def test_random_actions_are_seeded_and_in_bounds():
     assert np.all(a >= -1) and np.all(a <= 2) and len({tuple(r) for r in a}) == 5  # fresh each step
     np.testing.assert_array_equal(a, _random_acts(0, 7))
     assert not np.array_equal(a, _random_acts(0, 8)) and not np.array_equal(a, _random_acts(1, 7))
+    # Phrasings share starts, not random actions: every episode is an independent draw.
+    assert not np.array_equal(a, _random_acts(0, 7, instruction="y"))
 
 
 def test_mt10_random_cli(no_server, eval_benchmark, tmp_path):

@@ -11,7 +11,7 @@ use crate::policy::SkillDiffuser;
 use crate::policy::checkpoint;
 use crate::policy::encoders::ObservationBatch;
 use crate::policy::language::{LanguageEncoder, default_dir};
-use crate::policy::planner::predict_skills;
+use crate::policy::planner::{History, predict_skills};
 use crate::policy::rng::Rng;
 use crate::train::dataset::{Dataset, Observations};
 use anyhow::{Context, bail};
@@ -78,7 +78,7 @@ pub struct ProbeReport {
 pub fn probe(
     model: &SkillDiffuser,
     encoder: &LanguageEncoder,
-    histories: &[Vec<(u64, Vec<f32>)>],
+    histories: &[History],
     instructions: &[String],
 ) -> anyhow::Result<ProbeReport> {
     let n = instructions.len();
@@ -201,7 +201,7 @@ pub fn dataset_histories(
     ds: &Dataset,
     count: usize,
     seed: u64,
-) -> anyhow::Result<Vec<Vec<(u64, Vec<f32>)>>> {
+) -> anyhow::Result<Vec<History>> {
     let c = model.cfg.skill_predictor.context;
     let shape = model.cfg.observation.shape();
     let frame: usize = shape.iter().product();
@@ -251,7 +251,7 @@ pub fn frequent_instructions(ds: &Dataset, n: usize) -> Vec<String> {
             None => order.push((ep.instruction.clone(), 1)),
         }
     }
-    order.sort_by(|a, b| b.1.cmp(&a.1));
+    order.sort_by_key(|(_, count)| std::cmp::Reverse(*count));
     order.into_iter().take(n).map(|(s, _)| s).collect()
 }
 

@@ -96,7 +96,8 @@ fn plans_under_one_skill(model: &SkillDiffuser, states: &[[f32; 2]]) -> Vec<Vec<
         .unwrap()
         .contiguous()
         .unwrap();
-    let raw = Tensor::new(states, &Device::Cpu).unwrap();
+    let flat: Vec<f32> = states.concat();
+    let raw = Tensor::from_vec(flat, (b, 2), &Device::Cpu).unwrap();
     let obs = model.latent_norm.normalize(&raw).unwrap();
     let cur = obs.zeros_like().unwrap();
     let mut rngs: Vec<Rng> = (0..b).map(|_| Rng::new(42)).collect();

@@ -11,6 +11,7 @@ import contextlib
 import json
 import multiprocessing as mp
 import sys
+import zlib
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -113,9 +114,13 @@ def policy_setup(policy: str, address: str | None, suite: str, state_shape: tupl
     return info, kind, size, info.model_id
 
 
-def random_rng(seed: int, episode_seed: int) -> np.random.Generator:
-    """The random policy's generator of one episode: ``default_rng([2000, seed, episode_seed])``."""
-    return np.random.default_rng([RANDOM_STREAM, seed, episode_seed])
+def random_rng(seed: int, episode_seed: int, instruction: str) -> np.random.Generator:
+    """The random policy's generator of one episode:
+    ``default_rng([2000, seed, episode_seed, crc32(instruction)])``. The instruction is part of
+    it: phrasings of a task share their starts, and a random policy that also shared its actions
+    would replay one episode per start (LOReL: 15 distinct episodes per task, not 195), counted
+    as if independent."""
+    return np.random.default_rng([RANDOM_STREAM, seed, episode_seed, zlib.crc32(instruction.encode())])
 
 
 def state_act(fn: Callable[[np.ndarray], np.ndarray]) -> Act:
@@ -133,7 +138,7 @@ def episode_policy(policy: str, *, server: str | None, instruction: str, seed: i
     - ``server``: an episode on ``server`` for ``instruction`` with noise seed ``episode_seed``;
       the skill is reported at replanning steps.
     - ``random``: actions uniform in ``[low, high]``, fresh each step, from :func:`random_rng`
-      (seed, episode_seed) — reproducible, and the same for every phrasing of a task.
+      (seed, episode_seed, instruction) — reproducible, and independent across episodes.
     - ``expert``: ``expert()`` (state → action), built for this episode.
     """
     if policy == "server":
@@ -143,7 +148,7 @@ def episode_policy(policy: str, *, server: str | None, instruction: str, seed: i
                 return r.action, (int(r.skill) if r.replanned else None)
             yield act
     elif policy == "random":
-        rng = random_rng(seed, episode_seed)
+        rng = random_rng(seed, episode_seed, instruction)
         lo, hi = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
         yield lambda obs, state: (rng.uniform(lo, hi).astype(np.float32), None)
     elif policy == "expert":
@@ -160,7 +165,8 @@ def policy_json(policy: str, info: PolicyInfo | None, address: str | None) -> di
     if policy == "random":
         return dict(policy=policy,
                     random=dict(actions="uniform in the action space [low, high], fresh each step",
-                                generator=f"default_rng([{RANDOM_STREAM}, seed, episode_seed])"))
+                                generator=f"default_rng([{RANDOM_STREAM}, seed, episode_seed, "
+                                          "crc32(instruction)])"))
     return dict(policy=policy)
 
 

@@ -24,7 +24,7 @@ use std::collections::VecDeque;
 use std::sync::Arc;
 use std::time::Instant;
 
-pub use skills::{SkillPrediction, predict_skills};
+pub use skills::{History, SkillPrediction, predict_skills};
 
 /// A plan the episode is following.
 #[derive(Debug, Clone, PartialEq)]

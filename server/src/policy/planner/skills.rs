@@ -6,6 +6,10 @@ use crate::policy::language::InstructionEmbedding;
 use crate::policy::model::{Condition, Policy, SkillDiffuser};
 use candle_core::Result;
 
+/// An observation history as the planner keeps it: the last ≤ C *normalised* latents with their
+/// episode steps, oldest first.
+pub type History = Vec<(u64, Vec<f32>)>;
+
 /// The skill predictor's view of a batch of (history, instruction) pairs.
 #[derive(Debug, Clone)]
 pub struct SkillPrediction {
@@ -17,12 +21,11 @@ pub struct SkillPrediction {
     pub codes: Vec<u32>,
 }
 
-/// Predicts the skill for each `(histories[i], instructions[i])`; a history is the last ≤ C
-/// *normalised* latents with their episode steps, oldest first (as the planner keeps them).
+/// Predicts the skill for each `(histories[i], instructions[i])`.
 /// `None` for models without skills (the baselines).
 pub fn predict_skills(
     model: &SkillDiffuser,
-    histories: &[Vec<(u64, Vec<f32>)>],
+    histories: &[History],
     instructions: &[&InstructionEmbedding],
 ) -> Result<Option<SkillPrediction>> {
     let Policy::Planner {
