@@ -12,9 +12,8 @@ use skilldiffuser::policy::diffusion::{self, Denoiser};
 use skilldiffuser::policy::model::Policy;
 use skilldiffuser::policy::planner::{EpisodeState, Observation, StepInput, plan_step};
 use skilldiffuser::policy::rng::Rng;
-use skilldiffuser::policy::spec::{ActionSpec, ObservationSpec};
-use skilldiffuser::train::dataset::{self, EpisodeData, EpisodeMeta, Observations};
 use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
 
 const REACH: &str = "move the point to the goal";
 
@@ -35,31 +34,9 @@ fn write_reach(dir: &Path, episodes: usize, len: usize) {
             act.extend([a, 0.0]);
             x += 0.1 * a;
         }
-        eps.push(EpisodeData {
-            meta: EpisodeMeta {
-                shard: 0,
-                key: String::new(),
-                instruction: REACH.into(),
-                task: "reach".into(),
-                length: len,
-                success: true,
-            },
-            observations: Observations::State(obs),
-            actions: act,
-        });
+        eps.push(common::point_episode(REACH, "reach", obs, act));
     }
-    let obs = ObservationSpec {
-        kind: "state".into(),
-        shape: vec![2],
-        dtype: "float32".into(),
-    };
-    let act = ActionSpec {
-        shape: vec![2],
-        dtype: "float32".into(),
-        low: vec![-1.0, -1.0],
-        high: vec![1.0, 1.0],
-    };
-    dataset::write(dir, "synthetic", obs, act, eps).expect("writing the reach dataset");
+    common::write_points(dir, eps);
 }
 
 /// The tiny config with the U-Net's observation input set to `observation`.
@@ -67,6 +44,17 @@ fn config(observation: &str) -> String {
     let mut cfg: serde_json::Value = serde_json::from_str(common::TINY_CONFIG).unwrap();
     cfg["model"]["unet"]["observation"] = observation.into();
     cfg.to_string()
+}
+
+/// The observation-conditioned reach model, trained once per test binary.
+fn seen() -> SkillDiffuser {
+    static CK: OnceLock<(tempfile::TempDir, PathBuf)> = OnceLock::new();
+    let (_, dir) = CK.get_or_init(|| {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = train(tmp.path(), "embedding");
+        (tmp, dir)
+    });
+    checkpoint::load(dir).unwrap().model
 }
 
 fn train(dir: &Path, observation: &str) -> PathBuf {
@@ -133,9 +121,7 @@ fn max_diff(a: &[Vec<f32>], b: &[Vec<f32>]) -> f32 {
 #[test]
 fn plans_follow_the_goal_under_the_same_seed_and_skill() {
     let tmp = tempfile::tempdir().unwrap();
-    let seen = checkpoint::load(&train(tmp.path(), "embedding"))
-        .unwrap()
-        .model;
+    let seen = seen();
     let blind = checkpoint::load(&train(tmp.path(), "none")).unwrap().model;
     // Same point, goals on opposite sides (and one moved a little).
     let states = [[0.0f32, -0.75], [0.0, 0.75], [0.0, 0.65]];
@@ -158,10 +144,7 @@ fn plans_follow_the_goal_under_the_same_seed_and_skill() {
 
 #[test]
 fn the_planner_walks_to_goals_on_either_side() {
-    let tmp = tempfile::tempdir().unwrap();
-    let model = checkpoint::load(&train(tmp.path(), "embedding"))
-        .unwrap()
-        .model;
+    let model = seen();
     let emb = common::encoder().encode(REACH).unwrap();
     for g in [-0.75f32, 0.75] {
         let (mut ep, mut x) = (EpisodeState::new(3), 0.0f32);

@@ -88,27 +88,34 @@ pub fn write_left_right(dir: &Path, episodes_per_side: usize, len: usize) {
             x += 0.1 * a[0];
             y += 0.1 * a[1];
         }
-        eps.push(EpisodeData {
-            meta: EpisodeMeta {
-                shard: 0,
-                key: String::new(),
-                instruction: if dir_x < 0.0 {
-                    LEFT.into()
-                } else {
-                    RIGHT.into()
-                },
-                task: if dir_x < 0.0 {
-                    "left".into()
-                } else {
-                    "right".into()
-                },
-                length: len,
-                success: true,
-            },
-            observations: Observations::State(obs),
-            actions: act,
-        });
+        let (instruction, task) = if dir_x < 0.0 {
+            (LEFT, "left")
+        } else {
+            (RIGHT, "right")
+        };
+        eps.push(point_episode(instruction, task, obs, act));
     }
+    write_points(dir, eps);
+}
+
+/// One successful episode of a 2-d point task: `obs` and `act` are `T × 2`, row-major.
+pub fn point_episode(instruction: &str, task: &str, obs: Vec<f32>, act: Vec<f32>) -> EpisodeData {
+    EpisodeData {
+        meta: EpisodeMeta {
+            shard: 0,
+            key: String::new(),
+            instruction: instruction.into(),
+            task: task.into(),
+            length: act.len() / 2,
+            success: true,
+        },
+        observations: Observations::State(obs),
+        actions: act,
+    }
+}
+
+/// Writes a synthetic dataset of 2-d point episodes (2-d states, 2-d actions in [−1, 1]).
+pub fn write_points(dir: &Path, eps: Vec<EpisodeData>) {
     let obs = ObservationSpec {
         kind: "state".into(),
         shape: vec![2],

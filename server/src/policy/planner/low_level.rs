@@ -7,6 +7,7 @@ use crate::policy::inverse_dynamics::InverseDynamics;
 use crate::policy::language::InstructionEmbedding;
 use crate::policy::model::{Condition, SkillDiffuser};
 use crate::policy::rng::Rng;
+use crate::policy::skill_predictor::SkillInputs;
 use crate::policy::unet1d::TemporalUnet;
 use candle_core::{DType, Device, Result, Tensor};
 use std::time::Instant;
@@ -32,8 +33,6 @@ impl LowLevel<'_> {
         replan: &[usize],
         times: &mut StageTimes,
     ) -> Result<Vec<Vec<f32>>> {
-        let (h, d) = (model.cfg.horizon, model.cfg.observation.latent_dim());
-        let dev = Device::Cpu;
         if !replan.is_empty() {
             let t1 = Instant::now();
             let sub: Vec<EpisodeState> = replan.iter().map(|&i| states[i].clone()).collect();
@@ -42,61 +41,99 @@ impl LowLevel<'_> {
                 .map(|&i| inputs[i].instruction.as_ref())
                 .collect();
             let si = skill_inputs(model, &sub, &insts)?;
-            let (condition, codes) = match self.condition {
-                Condition::Skills { predictor, vq } => {
-                    let z = predictor.forward(&si, None)?;
-                    let mut scratch = Rng::new(0); // unused: no k-means or dropout outside training
-                    let q = vq.forward(&z, false, &mut scratch)?;
-                    (q.quantized, q.indices)
-                }
-                Condition::Language(mlp) => (mlp.forward(&si)?, vec![0; replan.len()]),
-            };
+            let (condition, codes) = self.condition(&si, replan.len())?;
             times.skill_ns = t1.elapsed().as_nanos() as u64;
             let t2 = Instant::now();
-            // Plans are displacements from the current latent: index 0 is inpainted with zero.
-            let cur = Tensor::zeros((replan.len(), d), DType::F32, &dev)?;
-            let mut rngs: Vec<Rng> = replan.iter().map(|&i| states[i].rng.clone()).collect();
-            let plans = {
-                let mut refs: Vec<&mut Rng> = rngs.iter_mut().collect();
-                diffusion::sample(
-                    diffusion::Denoiser {
-                        unet: self.unet,
-                        schedule: &model.schedule,
-                        cfg: &model.cfg.diffusion,
-                    },
-                    sampler,
-                    &condition,
-                    &si.current()?,
-                    &cur,
-                    h,
-                    &mut refs,
-                )?
-            };
-            let plans = plans.to_vec3::<f32>()?;
-            for (j, &i) in replan.iter().enumerate() {
-                let s = &mut states[i];
-                s.rng = rngs[j].clone();
-                let absolute = plans[j]
-                    .iter()
-                    .flat_map(|delta| {
-                        let delta = model.delta_norm.unnormalize_vec(delta);
-                        latents[i]
-                            .iter()
-                            .zip(delta)
-                            .map(|(z, dz)| z + dz)
-                            .collect::<Vec<_>>()
-                    })
-                    .collect();
-                s.plan = Some(Plan {
-                    latents: absolute,
-                    made_at: s.step,
-                    skill: codes[j],
-                });
-            }
+            self.plan(
+                model, sampler, &condition, &si, states, latents, replan, &codes,
+            )?;
             times.denoise_ns = t2.elapsed().as_nanos() as u64;
         }
-        // 3. act closed-loop: Ψ(observed s_t, normalised displacement to the next planned latent)
         let t3 = Instant::now();
+        let actions = self.act(model, states, latents)?;
+        times.inverse_ns = t3.elapsed().as_nanos() as u64;
+        Ok(actions)
+    }
+
+    /// The diffusion condition `(n, S)` and the skill code of each of `n` replanning episodes.
+    fn condition(&self, si: &SkillInputs, n: usize) -> Result<(Tensor, Vec<u32>)> {
+        Ok(match self.condition {
+            Condition::Skills { predictor, vq } => {
+                let z = predictor.forward(si, None)?;
+                let mut scratch = Rng::new(0); // unused: no k-means or dropout outside training
+                let q = vq.forward(&z, false, &mut scratch)?;
+                (q.quantized, q.indices)
+            }
+            Condition::Language(mlp) => (mlp.forward(si)?, vec![0; n]),
+        })
+    }
+
+    /// Samples a plan for each episode in `replan` and stores it (absolute latents) in its state.
+    #[allow(clippy::too_many_arguments)]
+    fn plan(
+        &self,
+        model: &SkillDiffuser,
+        sampler: Sampler,
+        condition: &Tensor,
+        si: &SkillInputs,
+        states: &mut [EpisodeState],
+        latents: &[Vec<f32>],
+        replan: &[usize],
+        codes: &[u32],
+    ) -> Result<()> {
+        let d = model.cfg.observation.latent_dim();
+        // Plans are displacements from the current latent: index 0 is inpainted with zero; the
+        // U-Net reads the current latent itself (`unet.observation`).
+        let cur = Tensor::zeros((replan.len(), d), DType::F32, &Device::Cpu)?;
+        let mut rngs: Vec<Rng> = replan.iter().map(|&i| states[i].rng.clone()).collect();
+        let plans = {
+            let mut refs: Vec<&mut Rng> = rngs.iter_mut().collect();
+            diffusion::sample(
+                diffusion::Denoiser {
+                    unet: self.unet,
+                    schedule: &model.schedule,
+                    cfg: &model.cfg.diffusion,
+                },
+                sampler,
+                condition,
+                &si.current()?,
+                &cur,
+                model.cfg.horizon,
+                &mut refs,
+            )?
+        };
+        for ((j, &i), plan) in replan.iter().enumerate().zip(plans.to_vec3::<f32>()?) {
+            let s = &mut states[i];
+            s.rng = rngs[j].clone();
+            let absolute = plan
+                .iter()
+                .flat_map(|delta| {
+                    let delta = model.delta_norm.unnormalize_vec(delta);
+                    latents[i]
+                        .iter()
+                        .zip(delta)
+                        .map(|(z, dz)| z + dz)
+                        .collect::<Vec<_>>()
+                })
+                .collect();
+            s.plan = Some(Plan {
+                latents: absolute,
+                made_at: s.step,
+                skill: codes[j],
+            });
+        }
+        Ok(())
+    }
+
+    /// Acts closed-loop for every episode: Ψ(observed s_t, normalised displacement to the next
+    /// planned latent).
+    fn act(
+        &self,
+        model: &SkillDiffuser,
+        states: &[EpisodeState],
+        latents: &[Vec<f32>],
+    ) -> Result<Vec<Vec<f32>>> {
+        let (h, d) = (model.cfg.horizon, model.cfg.observation.latent_dim());
         let mut next = Vec::with_capacity(states.len() * d);
         for (s, z) in states.iter().zip(latents) {
             let p = s
@@ -112,14 +149,11 @@ impl LowLevel<'_> {
             next.extend(model.delta_norm.normalize_vec(&delta));
         }
         let b = states.len();
-        let cur = Tensor::from_vec(latents.concat(), (b, d), &dev)?;
-        let next = Tensor::from_vec(next, (b, d), &dev)?;
-        let actions = self
-            .inverse_dynamics
+        let cur = Tensor::from_vec(latents.concat(), (b, d), &Device::Cpu)?;
+        let next = Tensor::from_vec(next, (b, d), &Device::Cpu)?;
+        self.inverse_dynamics
             .forward(&cur, &next)?
             .to_dtype(DType::F32)?
-            .to_vec2::<f32>()?;
-        times.inverse_ns = t3.elapsed().as_nanos() as u64;
-        Ok(actions)
+            .to_vec2::<f32>()
     }
 }
