@@ -1,14 +1,52 @@
-//! Every checkpoint under `models/` still loads and plans: a change to the model's names,
-//! shapes or config fields that would break a shipped checkpoint fails here.
+//! Every checkpoint under `models/` still loads and plans exactly as it did when its fixture was
+//! written: a change to the model's names, shapes, config fields or arithmetic that would alter a
+//! shipped checkpoint's plans fails here.
+//!
+//! The fixture (`tests/fixtures/shipped-plans.json`) holds, per model, the sha256 of its weights
+//! and three steps of skills, plans and actions for a fixed observation, instruction and seed.
+//! Rewrite it after retraining a shipped model with `SKILLDIFFUSER_BLESS=1 cargo test --release
+//! --test shipped_models`.
 
 mod common;
 
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
 use skilldiffuser::policy::checkpoint;
+use skilldiffuser::policy::model::SkillDiffuser;
 use skilldiffuser::policy::planner::{EpisodeState, Observation, StepInput, plan_step};
-use std::path::Path;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 
-#[test]
-fn every_shipped_checkpoint_loads_and_plans() {
+const INSTRUCTION: &str = "open the drawer";
+const SEED: u64 = 7;
+const STEPS: usize = 3;
+
+#[derive(Serialize, Deserialize, PartialEq, Debug)]
+struct RecordedStep {
+    skill: u32,
+    replanned: bool,
+    plan: Vec<f32>,
+    action: Vec<f32>,
+}
+
+#[derive(Serialize, Deserialize)]
+struct RecordedModel {
+    weights_sha256: String,
+    steps: Vec<RecordedStep>,
+}
+
+#[derive(Serialize, Deserialize)]
+struct Fixture {
+    /// The kernels dispatch on AVX-512, so bit-identity holds only between machines that agree.
+    avx512f: bool,
+    models: BTreeMap<String, RecordedModel>,
+}
+
+fn fixture_path() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/shipped-plans.json")
+}
+
+fn shipped_dirs() -> Vec<PathBuf> {
     let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
     let mut dirs: Vec<_> = std::fs::read_dir(&models)
         .unwrap()
@@ -16,40 +54,108 @@ fn every_shipped_checkpoint_loads_and_plans() {
         .filter(|p| p.join("config.json").exists())
         .collect();
     dirs.sort();
-    assert!(
-        !dirs.is_empty(),
-        "no checkpoints under {}",
-        models.display()
-    );
-    let emb = common::encoder().encode("open the drawer").unwrap();
-    for dir in dirs {
-        let model = checkpoint::load(&dir)
-            .unwrap_or_else(|e| panic!("{}: {e:#}", dir.display()))
-            .model;
-        let observation = match model.cfg.observation.shape()[..] {
-            [dim] => Observation::State(vec![0.0; dim]),
-            [height, width, _] => Observation::Image {
-                height,
-                width,
-                rgb: vec![128; height * width * 3],
-            },
-            ref other => panic!("{}: observation shape {other:?}", dir.display()),
-        };
+    assert!(!dirs.is_empty(), "no checkpoints under {}", models.display());
+    dirs
+}
+
+/// A fixed, non-trivial observation of the model's shape (a ramp, so every input matters).
+fn observation(model: &SkillDiffuser, step: usize) -> Observation {
+    match model.cfg.observation.shape()[..] {
+        [dim] => Observation::State(
+            (0..dim)
+                .map(|i| ((i * 7 + step * 3) % 11) as f32 / 11.0 - 0.5)
+                .collect(),
+        ),
+        [height, width, _] => Observation::Image {
+            height,
+            width,
+            rgb: (0..height * width * 3)
+                .map(|i| ((i * 31 + step * 17) % 251) as u8)
+                .collect(),
+        },
+        ref other => panic!("observation shape {other:?}"),
+    }
+}
+
+fn run(dir: &Path) -> RecordedModel {
+    let model = checkpoint::load(dir)
+        .unwrap_or_else(|e| panic!("{}: {e:#}", dir.display()))
+        .model;
+    let emb = common::encoder().encode(INSTRUCTION).unwrap();
+    let mut episode = EpisodeState::new(SEED);
+    let mut steps = Vec::new();
+    for step in 0..STEPS {
         let inp = StepInput {
-            episode: EpisodeState::new(0),
-            observation,
+            episode,
+            observation: observation(&model, step),
             instruction: emb.clone(),
-            force_replan: false,
+            // Step 1 replans again so both the first plan and a replan from history are covered.
+            force_replan: step == 1,
         };
         let out = plan_step(&model, model.cfg.diffusion.sampler, vec![inp])
             .unwrap_or_else(|e| panic!("{}: {e:#}", dir.display()))
             .0
             .remove(0);
-        assert!(
-            out.action.iter().all(|a| a.is_finite()),
-            "{}: {:?}",
-            dir.display(),
-            out.action
+        assert!(out.action.iter().all(|a| a.is_finite()), "{}", dir.display());
+        episode = out.episode;
+        steps.push(RecordedStep {
+            skill: out.skill,
+            replanned: out.replanned,
+            plan: out.plan,
+            action: out.action,
+        });
+    }
+    let weights = std::fs::read(checkpoint::weights_path(dir)).unwrap();
+    RecordedModel {
+        weights_sha256: format!("{:x}", Sha256::digest(&weights)),
+        steps,
+    }
+}
+
+fn bits(v: &[f32]) -> Vec<u32> {
+    v.iter().map(|x| x.to_bits()).collect()
+}
+
+#[test]
+fn every_shipped_checkpoint_plans_as_recorded() {
+    let avx512f = std::arch::is_x86_feature_detected!("avx512f");
+    let measured: BTreeMap<String, RecordedModel> = shipped_dirs()
+        .iter()
+        .map(|d| (d.file_name().unwrap().to_string_lossy().into_owned(), run(d)))
+        .collect();
+    if std::env::var_os("SKILLDIFFUSER_BLESS").is_some() {
+        let fixture = Fixture {
+            avx512f,
+            models: measured,
+        };
+        std::fs::write(fixture_path(), serde_json::to_string_pretty(&fixture).unwrap()).unwrap();
+        return;
+    }
+    let fixture: Fixture = serde_json::from_slice(&std::fs::read(fixture_path()).unwrap())
+        .expect("fixture parses (rewrite it with SKILLDIFFUSER_BLESS=1)");
+    let names: Vec<_> = measured.keys().collect();
+    assert_eq!(
+        names,
+        fixture.models.keys().collect::<Vec<_>>(),
+        "models/ and the fixture list different checkpoints"
+    );
+    for (name, got) in &measured {
+        let want = &fixture.models[name];
+        assert_eq!(
+            got.weights_sha256, want.weights_sha256,
+            "{name}: weights changed since the fixture was written (bless it if retrained)"
         );
+        for (k, (g, w)) in got.steps.iter().zip(&want.steps).enumerate() {
+            assert_eq!((g.skill, g.replanned), (w.skill, w.replanned), "{name} step {k}");
+            if avx512f == fixture.avx512f {
+                assert_eq!(bits(&g.plan), bits(&w.plan), "{name} step {k}: plan");
+                assert_eq!(bits(&g.action), bits(&w.action), "{name} step {k}: action");
+            } else {
+                // Other kernels round differently; the plans must still agree closely.
+                for (a, b) in g.plan.iter().chain(&g.action).zip(w.plan.iter().chain(&w.action)) {
+                    assert!((a - b).abs() <= 1e-3 * (1.0 + b.abs()), "{name} step {k}: {a} vs {b}");
+                }
+            }
+        }
     }
 }
