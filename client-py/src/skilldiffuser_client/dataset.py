@@ -1,4 +1,4 @@
-"""Writes the dataset format that ``skilldiffuser train`` reads (docs/dataset.md).
+"""Writes (and reads back) the dataset format that ``skilldiffuser train`` reads (docs/dataset.md).
 
 A directory with ``manifest.json`` and safetensors shards; episode ``key`` holds
 ``<key>.observations`` ``(T, *obs_shape)`` (float32 states or uint8 HWC images) and
@@ -9,10 +9,11 @@ from __future__ import annotations
 
 import json
 import pathlib
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
-from safetensors.numpy import save_file
+from safetensors.numpy import load_file, save_file
 
 FORMAT = "skilldiffuser-dataset"
 VERSION = 1
@@ -84,3 +85,36 @@ class DatasetWriter:
         path = self.out / "manifest.json"
         path.write_text(json.dumps(manifest, indent=1))
         return path
+
+
+@dataclass
+class Stored:
+    """One episode read back from a dataset: its manifest entry and its tensors by name
+    (``observations``, ``actions`` and any extra such as ``states``)."""
+
+    meta: dict
+    tensors: dict[str, np.ndarray]
+
+
+def read_manifest(data: pathlib.Path) -> dict:
+    """The manifest of dataset ``data``, checked to be this format and version."""
+    path = pathlib.Path(data) / "manifest.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} does not exist: {data} is not a dataset directory")
+    manifest = json.loads(path.read_text())
+    if manifest.get("format") != FORMAT or manifest.get("version") != VERSION:
+        raise ValueError(f"{path}: format {manifest.get('format')!r} version {manifest.get('version')!r}, "
+                         f"expected {FORMAT!r} version {VERSION}")
+    return manifest
+
+
+def read_episodes(data: pathlib.Path, manifest: dict) -> Iterator[Stored]:
+    """The episodes of ``data`` in manifest order, loading one shard at a time."""
+    shard: dict[str, np.ndarray] = {}
+    loaded = -1
+    for meta in manifest["episodes"]:
+        if meta["shard"] != loaded:  # writers fill shards in episode order: each is loaded once
+            loaded = meta["shard"]
+            shard = load_file(str(pathlib.Path(data) / manifest["shards"][loaded]))
+        prefix = meta["key"] + "."
+        yield Stored(meta, {k[len(prefix):]: v for k, v in shard.items() if k.startswith(prefix)})
