@@ -18,7 +18,7 @@ import pytest
 from gymnasium import spaces
 from minari.data_collector import EpisodeBuffer
 
-from skilldiffuser_client import cli
+from skilldiffuser_client import cli, minari_io
 from skilldiffuser_client.dataset import DatasetWriter, Recorded, read_episodes, read_manifest
 from skilldiffuser_client.dataset_cli import dataset_main
 from skilldiffuser_client.minari_io import minari_root
@@ -113,7 +113,9 @@ def _synthetic(out: pathlib.Path, kind: str) -> pathlib.Path:
 
 
 @pytest.mark.parametrize("kind", ["state", "image"])
-def test_synthetic_round_trip_with_failures(kind: str, tmp_path: pathlib.Path) -> None:
+def test_synthetic_round_trip_with_failures(kind: str, tmp_path: pathlib.Path,
+                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(minari_io, "CHUNK", 2)  # two writes: episode metadata must land on the right ids
     data = _synthetic(tmp_path / "data", kind)
     _assert_same(data, _round_trip(data, tmp_path, "mt10-synthetic-v0"))
     ds, metas = _minari_view(tmp_path / "minari", "mt10-synthetic-v0")
@@ -121,6 +123,7 @@ def test_synthetic_round_trip_with_failures(kind: str, tmp_path: pathlib.Path) -
     assert failed.rewards.tolist() == [0.0] * 5
     assert failed.truncations.tolist() == [False] * 4 + [True] and not failed.terminations.any()
     assert [bool(m["success"]) for m in metas] == [True, False, True]
+    assert [m["instruction"] for m in metas] == ["reach the goal", "push the puck", "reach the goal"]
     assert all(m["final_observation_repeated"] for m in metas)
     assert ("states_rows" in metas[0]) == (kind == "image")
 

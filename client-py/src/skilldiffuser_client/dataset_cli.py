@@ -17,7 +17,8 @@ MINARI_MISSING = "Minari is not installed: pip install 'skilldiffuser-client[min
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="skilldiffuser-dataset", description=__doc__)
+    p = argparse.ArgumentParser(prog="skilldiffuser-dataset", description="Converts datasets between the "
+                                "skilldiffuser format (docs/dataset.md) and local Minari datasets.")
     sub = p.add_subparsers(dest="command", required=True)
     root_help = "Minari datasets directory (default: $MINARI_DATASETS_PATH, else ~/.minari/datasets)"
     e = sub.add_parser("export-minari", help="write a dataset directory as a local Minari dataset")
