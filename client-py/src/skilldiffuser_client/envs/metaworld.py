@@ -7,9 +7,11 @@ cameras render upside down and are turned upright. Episodes stop at 500 steps.
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -36,35 +38,45 @@ MT10_INSTRUCTIONS = {
 }
 
 MAX_STEPS = 500
+# ``skilldiffuser-eval mt10`` seed s evaluates on MT10(1000 + s): goals disjoint from the
+# collection benchmarks MT10(0), MT10(1), …
+EVAL_BENCHMARK_SEED = 1000
 UPSIDE_DOWN_CAMERAS = {"corner", "corner2", "corner3", "corner4"}
 
 
 @dataclass
 class StepResult:
-    """One environment step."""
+    """One environment step; ``reward`` and ``info`` are Meta-World's own."""
 
     observation: np.ndarray
     success: bool
     truncated: bool
     state: np.ndarray
+    reward: float = 0.0
+    info: dict[str, Any] = field(default_factory=dict)
 
 
 class Mt10Env:
-    """One MT10 task; :meth:`reset` takes the goal variation index (0..49) of the benchmark."""
+    """One MT10 task; :meth:`reset` takes the goal variation index (0..49) of the benchmark.
+
+    ``rendering`` builds the camera for :meth:`render` in a state environment too (an image
+    environment always has it); the physics is the same either way.
+    """
 
     def __init__(self, task: str, benchmark, observation: str = "state", camera: str = "corner",
-                 size: int = 64):
+                 size: int = 64, rendering: bool = False):
         if task not in MT10_TASKS:
             raise ValueError(f"unknown MT10 task {task!r}; one of {MT10_TASKS}")
         if observation not in ("state", "image"):
             raise ValueError("observation must be 'state' or 'image'")
         self.task, self.observation, self.camera, self.size = task, observation, camera, size
+        rendering = rendering or observation == "image"
         kwargs = {}
-        if observation == "image":
+        if rendering:
             kwargs = dict(render_mode="rgb_array", camera_name=camera, width=size, height=size)
         self.env = benchmark.train_classes[task](**kwargs)
         self.tasks = [t for t in benchmark.train_tasks if t.env_name == task]
-        if observation == "image":
+        if rendering:
             m = self.env.model
             m.light_castshadow[:] = 0
             m.mat_reflectance[:] = 0
@@ -85,13 +97,16 @@ class Mt10Env:
     def observation_shape(self) -> tuple[int, ...]:
         return (39,) if self.observation == "state" else (self.size, self.size, 3)
 
-    def _obs(self, state: np.ndarray) -> np.ndarray:
-        if self.observation == "state":
-            return state.astype(np.float32)
+    def render(self) -> np.ndarray:
+        """The camera's view, ``(size, size, 3)`` uint8, upright (needs an image environment or
+        ``rendering``)."""
         img = self.env.render()
         if self.camera in UPSIDE_DOWN_CAMERAS:
             img = img[::-1, ::-1]
         return np.ascontiguousarray(img, dtype=np.uint8)
+
+    def _obs(self, state: np.ndarray) -> np.ndarray:
+        return state.astype(np.float32) if self.observation == "state" else self.render()
 
     def reset(self, variation: int, seed: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Resets to goal variation ``variation`` of this task; returns (observation, state)."""
@@ -103,10 +118,11 @@ class Mt10Env:
     def step(self, action: np.ndarray) -> StepResult:
         """One step; ``success`` is Meta-World's ``info['success']``."""
         a = np.clip(np.asarray(action, dtype=np.float32), self.action_low, self.action_high)
-        state, _, _, truncated, info = self.env.step(a)
+        state, reward, _, truncated, info = self.env.step(a)
         self.steps += 1
         truncated = bool(truncated) or self.steps >= MAX_STEPS
-        return StepResult(self._obs(state), bool(info["success"] > 0.5), truncated, state)
+        return StepResult(self._obs(state), bool(info["success"] > 0.5), truncated, state,
+                          float(reward), info)
 
     def close(self) -> None:
         self.env.close()
@@ -128,3 +144,9 @@ def make_mt10(seed: int = 0):
     import metaworld  # noqa: PLC0415 — heavy import, only when environments are built
 
     return metaworld.MT10(seed=seed)
+
+
+@functools.lru_cache(maxsize=1)
+def cached_mt10(seed: int):
+    """``make_mt10(seed)``, kept for the process's next call (building one takes ~6 s)."""
+    return make_mt10(seed)
