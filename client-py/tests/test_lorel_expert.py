@@ -50,8 +50,8 @@ def test_predicate_fires_for_exactly_its_motion(env, task):
 
         out = run_episode(env, start, (motion,), 20, act)
         final = env.state()
-        successes += out["success"]
-        assert out["success"] == motion.holds(states[0], final)
+        successes += out.success
+        assert out.success == motion.holds(states[0], final)
         clean += not any(m.holds(states[0], final) for other, m in TASKS.items() if other != task)
     assert successes >= 5, (task, successes)
     assert clean >= 5, (task, clean)
@@ -63,7 +63,7 @@ def test_expert_chains_a_composition(env):
     start = episode_start(0, 105, 0, motions)
     expert = Expert(motions)
     out = run_episode(env, start, motions, 40, lambda obs, state: (expert.act(state), None))
-    assert out["success"], out
+    assert out.success, out
 
 
 def test_expert_evaluation(tmp_path):

@@ -7,9 +7,10 @@ import pytest
 
 from skilldiffuser_client.client import PolicyInfo
 from skilldiffuser_client.eval_common import check_observation
-from skilldiffuser_client.evaluate import format_table, summarise
+from skilldiffuser_client.evaluate import Mt10Episode, format_table, summarise
 from skilldiffuser_client.plots import instruction_words, skill_heatmap, skill_word_matrix, success_bar_chart
 from skilldiffuser_client.stats import wilson_interval
+from skilldiffuser_client.suite import EpisodeRecord, Outcome
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -29,18 +30,30 @@ def test_wilson_interval():
         wilson_interval(3, 2)
 
 
-def _records():
+def _typed_records() -> list[EpisodeRecord]:
     rows = []
     for seed in (0, 1):
         for task, ins, ok, skills in [("reach-v3", "Reach the goal point.", True, [0, 2]),
                                       ("push-v3", "push the puck", False, [1, 1])]:
-            rows.append(dict(task=task, instruction=ins, seed=seed, episode=0, success=ok and seed == 0,
-                             steps=10 + seed, skills=skills, replan_steps=[0, 3]))
+            spec = Mt10Episode(task, ins, seed, 0, 1000 + seed, 0, seed * 100000)
+            rows.append(EpisodeRecord(spec, Outcome(ok and seed == 0, 10 + seed, skills, [0, 3])))
     return rows
 
 
+def _records() -> list[dict]:
+    """The results.json entries of :func:`_typed_records`, what the figures read."""
+    return [r.to_json() for r in _typed_records()]
+
+
+def test_record_json():
+    (r, *_) = _typed_records()
+    assert r.to_json() == dict(task="reach-v3", instruction="Reach the goal point.", seed=0, episode=0,
+                               benchmark_seed=1000, variation=0, episode_seed=0, success=True, steps=10,
+                               skills=[0, 2], replan_steps=[0, 3])
+
+
 def test_summarise():
-    r = summarise(_records(), ["reach-v3", "push-v3"], (0, 1), per_instruction=True)
+    r = summarise(_typed_records(), ["reach-v3", "push-v3"], (0, 1), per_instruction=True)
     assert r["tasks"]["reach-v3"]["rate"] == 0.5 and r["tasks"]["push-v3"]["rate"] == 0.0
     assert r["tasks"]["reach-v3"]["per_seed"] == {"0": 1.0, "1": 0.0}
     assert r["overall"]["rate"] == 0.25 and r["overall"]["n"] == 4 and r["overall"]["successes"] == 1
@@ -69,7 +82,7 @@ def test_skill_word_matrix():
 
 def test_figures(tmp_path):
     recs = _records()
-    r = summarise(recs, ["reach-v3", "push-v3"], (0, 1), per_instruction=False)
+    r = summarise(_typed_records(), ["reach-v3", "push-v3"], (0, 1), per_instruction=False)
     assert success_bar_chart(r, tmp_path / "s.png").read_bytes()[:8] == PNG
     assert skill_heatmap(recs, tmp_path / "k.png", num_skills=8).read_bytes()[:8] == PNG
     assert skill_heatmap([], tmp_path / "empty.png").read_bytes()[:8] == PNG

@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 import argparse
-import json
+import dataclasses
 import pathlib
 import sys
 
@@ -67,90 +67,61 @@ POLICY_HELP = ("what acts: the served model (default), uniform random actions, o
                "experts — the references run the same starts, protocol and outputs without a server")
 
 
-def _policy_argument(m: argparse.ArgumentParser) -> None:
+def _suites():
+    """The evaluation suites, one subcommand each."""
+    from .evaluate import Mt10Suite  # noqa: PLC0415 — heavy imports only when evaluating
+    from .evaluate_lorel import LorelComposeSuite, LorelSuite  # noqa: PLC0415
+
+    return {s.name: s for s in (Mt10Suite, LorelSuite, LorelComposeSuite)}
+
+
+def _common_arguments(m: argparse.ArgumentParser, suite) -> None:
+    """The flags every suite takes (dest = the EvalOptions field; unset = the config's default)."""
     from .eval_common import POLICIES  # noqa: PLC0415
+    from .runner import LOCAL_RAY  # noqa: PLC0415
 
-    m.add_argument("--policy", choices=POLICIES, default="server", help=POLICY_HELP)
-
-
-def _policy(a: argparse.Namespace) -> str:
-    """The chosen policy (``--expert`` is an alias of ``--policy expert``)."""
-    if getattr(a, "expert", False):
-        if a.policy not in ("server", "expert"):
-            raise SystemExit(f"skilldiffuser-eval: --expert contradicts --policy {a.policy}")
-        return "expert"
-    return a.policy
-
-
-def _lorel_parser(sub, name: str, help_text: str, steps: int) -> None:
-    m = sub.add_parser(name, help=help_text)
-    m.add_argument("--server", default="127.0.0.1:50051", help="policy server address (--policy server)")
-    _policy_argument(m)
-    m.add_argument("--expert", action="store_true", help="alias of --policy expert (the scripted experts)")
-    m.add_argument("--repeats", type=int, default=5, help="episodes per instruction per seed")
-    m.add_argument("--seeds", type=int, nargs="+", default=[0])
-    m.add_argument("--tasks", nargs="*", default=None, help="subset of the tasks (their seen phrasing)"
-                   if name == "lorel" else "subset of the compositions (their instructions)")
-    if name == "lorel":
-        m.add_argument("--categories", nargs="*", default=None,
-                       help="subset of: seen, 'unseen verb', 'unseen noun', 'unseen verb+noun', human")
-    m.add_argument("--workers", type=int, default=2, help="environments stepping in parallel")
-    m.add_argument("--max-steps", type=int, default=None, help=f"episode length (default {steps})")
-    m.add_argument("--stream", action="store_true", help="run episodes over PlanStream")
-    m.add_argument("--ddim-steps", type=int, default=None, help="override the server's sampler with DDIM-k")
-    m.add_argument("--montage", type=pathlib.Path, default=None,
-                   help="also write a PNG of each task's first and last frame under its expert")
-    m.add_argument("--out", type=pathlib.Path, default=pathlib.Path(f"runs/eval-{name}"),
-                   help="results directory")
-
-
-def _eval_lorel(a: argparse.Namespace) -> int:
-    from .evaluate_lorel import LorelEvalConfig, evaluate_lorel, expert_montage  # noqa: PLC0415
-
-    policy = _policy(a)
-    cfg = LorelEvalConfig(server=a.server if policy == "server" else None, suite=a.suite, repeats=a.repeats,
-                          seeds=tuple(a.seeds), tasks=tuple(a.tasks) if a.tasks else None,
-                          categories=tuple(a.categories) if getattr(a, "categories", None) else None,
-                          workers=a.workers, max_steps=a.max_steps, stream=a.stream, ddim_steps=a.ddim_steps,
-                          policy=policy, out=a.out)
-    evaluate_lorel(cfg)
-    if a.montage:
-        print(f"wrote {expert_montage(a.montage, suite=a.suite)}")
-    return 0
+    d = suite.config_type(suite=suite.name)
+    m.add_argument("--server", help=f"policy server address (--policy server; default {d.server})")
+    m.add_argument("--policy", choices=POLICIES, help=POLICY_HELP)
+    seeds = " ".join(map(str, d.seeds))
+    m.add_argument("--seeds", type=int, nargs="+", help=f"evaluation seeds (default {seeds})")
+    m.add_argument("--workers", type=int, help=f"environments stepping in parallel (default {d.workers})")
+    m.add_argument("--instructions", type=pathlib.Path, metavar="FILE",
+                   help='JSON: task → list of phrasings (or → {category: list}) to evaluate instead of the '
+                        "suite's own; see client-py/examples/instructions-*.json")
+    m.add_argument("--stream", action="store_true", default=None, help="run episodes over PlanStream")
+    m.add_argument("--ddim-steps", type=int, help="override the server's sampler with DDIM-k")
+    m.add_argument("--ray", nargs="?", const=LOCAL_RAY, metavar="ADDRESS",
+                   help="run episodes as Ray tasks on the cluster at ADDRESS (e.g. auto, ray://host:10001) "
+                        "or, without one, on a new local cluster of --workers CPUs")
+    m.add_argument("--out", type=pathlib.Path, help=f"results directory (default {d.out})")
 
 
 def eval_main(argv: list[str] | None = None) -> int:
-    """``skilldiffuser-eval mt10 | lorel | lorel-compose [--server ADDR | --policy random|expert] [...]``."""
+    """``skilldiffuser-eval SUITE [--server ADDR | --policy random|expert] [...]`` for every suite."""
     p = argparse.ArgumentParser(prog="skilldiffuser-eval")
     sub = p.add_subparsers(dest="suite", required=True)
-    m = sub.add_parser("mt10", help="success rates on Meta-World MT10 (a running server, or a reference)")
-    m.add_argument("--server", default="127.0.0.1:50051", help="policy server address (--policy server)")
-    _policy_argument(m)
-    m.add_argument("--episodes", type=int, default=10, help="episodes per task per seed")
-    m.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    m.add_argument("--tasks", nargs="*", default=None)
-    m.add_argument("--workers", type=int, default=2, help="environments stepping in parallel")
-    m.add_argument("--max-steps", type=int, default=500)
-    m.add_argument("--instructions", type=pathlib.Path, help="JSON: task → list of instructions to evaluate")
-    m.add_argument("--stream", action="store_true", help="run episodes over PlanStream")
-    m.add_argument("--ddim-steps", type=int, default=None, help="override the server's sampler with DDIM-k")
-    m.add_argument("--camera", default="corner", help="camera of image observations (image models)")
-    m.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/eval-mt10"),
-                   help="results directory")
-    _lorel_parser(sub, "lorel", "the 77 LOReL instructions × repeats, 20 steps (Tables 1–2)", 20)
-    _lorel_parser(sub, "lorel-compose", "the 12 LOReL compositions × repeats, 40 steps", 40)
+    suites = _suites()
+    for name, suite in suites.items():
+        m = sub.add_parser(name, help=suite.help)
+        _common_arguments(m, suite)
+        suite.add_arguments(m)
     a = p.parse_args(argv)
-    if a.suite in ("lorel", "lorel-compose"):
-        return _eval_lorel(a)
-    from .evaluate import EvalConfig, evaluate_mt10  # noqa: PLC0415
+    suite = suites[a.suite]
+    names = {f.name for f in dataclasses.fields(suite.config_type)} - {"suite"}
+    fields = {k: v for k, v in vars(a).items() if k in names and v is not None}
+    try:
+        if "instructions" in fields:
+            from .suite import load_instructions  # noqa: PLC0415
 
-    instructions = json.loads(a.instructions.read_text()) if a.instructions else None
-    cfg = EvalConfig(server=a.server if a.policy == "server" else None, episodes=a.episodes,
-                     seeds=tuple(a.seeds),
-                     tasks=tuple(a.tasks) if a.tasks else None, workers=a.workers, max_steps=a.max_steps,
-                     instructions=instructions, stream=a.stream, ddim_steps=a.ddim_steps, out=a.out,
-                     camera=a.camera, policy=a.policy)
-    evaluate_mt10(cfg)
+            fields["instructions"] = load_instructions(fields["instructions"])
+        cfg = suite.config_from_args(fields)
+    except ValueError as e:
+        raise SystemExit(f"skilldiffuser-eval {a.suite}: {e}") from e
+    from .runner import evaluate  # noqa: PLC0415
+
+    evaluate(suite(cfg))
+    suite.after(cfg, a)
     return 0
 
 

@@ -1,27 +1,20 @@
-"""What the evaluations share (``skilldiffuser-eval mt10 | lorel | lorel-compose``): the policy
+"""The policy side of every evaluation (``skilldiffuser-eval mt10 | lorel | lorel-compose``): the
 choice (:data:`POLICIES`: the served model, uniform random actions or the suite's scripted
-experts), the server check, per-process connections, the episode runner over worker processes,
-summaries with Wilson intervals, the text table, the skill numbers and the output files
-(results.json and the figures).
+experts), the server check, per-process connections, one episode's :data:`Act`, and the policy's
+results.json blocks (``policy``, ``server``, the skill numbers). The runner is :mod:`.runner`, the
+tables and output files :mod:`.report`.
 """
 
 from __future__ import annotations
 
 import contextlib
-import json
-import multiprocessing as mp
-import sys
 import zlib
-from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
-from pathlib import Path
-from typing import Any
+from collections.abc import Callable, Iterator, Mapping
 
 import numpy as np
-from tqdm import tqdm
 
 from .client import PolicyClient, PolicyInfo
 from .skill_stats import format_skills, skill_stats
-from .stats import wilson_interval
 
 POLICIES = ("server", "random", "expert")
 POLICY_NAMES = {"random": "uniform random actions", "expert": "scripted experts"}
@@ -187,133 +180,3 @@ def print_skills(results: Mapping) -> None:
     if the served model has skills."""
     if results.get("skills"):
         print(format_skills(results["skills"]))
-
-
-def run_jobs(fn: Callable[[Any], dict], jobs: Sequence, workers: int, desc: str) -> list[dict]:
-    """``fn(job)`` for every job, in ``workers`` spawned processes (or this one for ``workers <= 1``,
-    closing this process's connections afterwards), with a progress bar; results in job order."""
-    records: list[dict | None] = [None] * len(jobs)
-    bar = tqdm(total=len(jobs), desc=desc, unit="ep")
-    done = 0
-
-    def take(i: int, rec: dict) -> None:
-        nonlocal done
-        records[i] = rec
-        done += bool(rec["success"])
-        bar.update(1)
-        bar.set_postfix(success=f"{done}/{bar.n}")
-
-    try:
-        if workers <= 1:
-            try:
-                for i, j in enumerate(jobs):
-                    take(i, fn(j))
-            finally:
-                close_clients()
-        else:
-            with mp.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
-                for i, rec in pool.imap_unordered(_indexed, [(fn, i, j) for i, j in enumerate(jobs)]):
-                    take(i, rec)
-    finally:
-        bar.close()
-    return records  # type: ignore[return-value]
-
-
-def _indexed(arg: tuple[Callable[[Any], dict], int, Any]) -> tuple[int, dict]:
-    fn, i, job = arg
-    return i, fn(job)
-
-
-def summary(records: list[dict]) -> dict:
-    """n, successes, rate, 95% Wilson interval and mean steps of some episodes."""
-    n = len(records)
-    k = sum(1 for r in records if r["success"])
-    lo, hi = wilson_interval(k, n)
-    return dict(n=n, successes=k, rate=k / n if n else 0.0, ci=[lo, hi],
-                mean_steps=float(np.mean([r["steps"] for r in records])) if n else 0.0)
-
-
-def with_seeds(records: list[dict], seeds: Iterable[int]) -> dict:
-    """:func:`summary` plus the rate per evaluation seed."""
-    s = summary(records)
-    s["per_seed"] = {str(seed): summary([r for r in records if r["seed"] == seed])["rate"] for seed in seeds}
-    return s
-
-
-def summarise(records: list[dict], tasks: list[str], seeds: Iterable[int], per_instruction: bool) -> dict:
-    """Per-task, overall and (optionally) per-instruction results from episode records.
-
-    ``overall.rate`` is the mean of the per-task rates (each task weighs the same); its ``ci`` is
-    the Wilson interval of all episodes pooled (``pooled_rate``).
-    """
-    seeds = list(seeds)
-    by_task = {t: with_seeds([r for r in records if r["task"] == t], seeds) for t in tasks}
-    pooled = summary(records)
-    overall = dict(
-        n=pooled["n"], successes=pooled["successes"],
-        rate=float(np.mean([s["rate"] for s in by_task.values()])) if by_task else 0.0,
-        pooled_rate=pooled["rate"], ci=pooled["ci"], mean_steps=pooled["mean_steps"],
-        per_seed={str(seed): float(np.mean([s["per_seed"][str(seed)] for s in by_task.values()]))
-                  for seed in seeds} if by_task else {},
-    )
-    out = dict(tasks=by_task, overall=overall)
-    if per_instruction:
-        out["instructions"] = {
-            t: {ins: with_seeds([r for r in records if r["task"] == t and r["instruction"] == ins], seeds)
-                for ins in dict.fromkeys(r["instruction"] for r in records if r["task"] == t)}
-            for t in tasks
-        }
-    return out
-
-
-def pct(x: float) -> str:
-    """A rate as ``' 42.0%'``."""
-    return f"{100 * x:5.1f}%"
-
-
-def _row(name: str, s: Mapping, width: int) -> str:
-    lo, hi = s["ci"]
-    return (f"{name:{width}s} {s['successes']:>4d}/{s['n']:<4d} {pct(s['rate']):>7s}   "
-            f"[{pct(lo)}, {pct(hi)}] {s['mean_steps']:10.1f}")
-
-
-def format_table(results: Mapping, label: str = "task") -> str:
-    """The per-task table (and per-seed averages, per-instruction rows) as text."""
-    width = max([26, *(len(t) + 1 for t in results["tasks"])])
-    lines = [f"{label:{width}s} {'succ/n':^9s} {'rate':>7s}   {'95% CI':^16s} {'mean steps':>10s}"]
-    lines += [_row(t, s, width) for t, s in results["tasks"].items()]
-    o = results["overall"]
-    lines.append(_row("average", o, width))
-    lines.append("(average: mean of the per-task rates; interval and mean steps from all episodes pooled)")
-    if len(o["per_seed"]) > 1:
-        per_seed = ", ".join(f"seed {k}: {pct(v).strip()}" for k, v in o["per_seed"].items())
-        lines.append(f"per-seed averages: {per_seed}")
-    for t, per in results.get("instructions", {}).items():
-        for ins, s in per.items():
-            lines.append("  " + _row(t, s, width - 2) + f"  {ins!r}")
-    return "\n".join(lines)
-
-
-def write_outputs(results: dict, out: Path, records: list[dict], num_skills: int | None,
-                  charts: Mapping[str, tuple[Mapping, str | None]]) -> None:
-    """Writes ``out/results.json``, one success bar chart per entry of ``charts``
-    (file name → (results-like mapping with ``tasks`` and ``overall``, title or None for the
-    default)) and, when a served model has skills (``num_skills``; None for the reference
-    policies), ``out/skills.png``; prints what it wrote."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "results.json").write_text(json.dumps(results, indent=1))
-    written = [out / "results.json"]
-    try:
-        from .plots import skill_heatmap, success_bar_chart  # noqa: PLC0415 — matplotlib is optional
-
-        for name, (res, title) in charts.items():
-            written.append(success_bar_chart(res, out / name, title=title))
-        if num_skills:
-            written.append(skill_heatmap(records, out / "skills.png", num_skills=num_skills))
-        else:  # no skills chosen: no heatmap, and none left over from an earlier run in ``out``
-            (out / "skills.png").unlink(missing_ok=True)
-        print("wrote " + ", ".join(str(p) for p in written))
-    except ImportError as e:
-        print(f"wrote {out / 'results.json'} (no plots: {e}; install skilldiffuser-client[plots])",
-              file=sys.stderr)
