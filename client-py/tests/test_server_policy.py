@@ -88,6 +88,22 @@ def test_lifecycle(served, client):
 
 
 @pytest.mark.parametrize("stream", [False, True], ids=["unary", "stream"])
+def test_same_as_a_client_episode(client, stream):
+    """The policy is one Episode of the client: the same seed and observations give the same plans."""
+    rng = np.random.default_rng(0)
+    observations = rng.normal(size=(5, 39)).astype(np.float32)
+    with client.episode("reach the goal point", seed=11, stream=stream) as ep:
+        direct = [ep.plan(o, ddim_steps=3) for o in observations]
+    with ServerPolicy(client, "reach the goal point", seed=11, stream=stream, ddim_steps=3) as policy:
+        wrapped = [policy(o) for o in observations]
+    for r, (action, info) in zip(direct, wrapped, strict=True):
+        np.testing.assert_array_equal(r.action, action)
+        np.testing.assert_array_equal(r.planned_latents, info["planned_latents"])
+        assert (r.skill, r.replanned, r.step, r.seed) == (info["skill"], info["replanned"], info["step"],
+                                                         info["seed"])
+
+
+@pytest.mark.parametrize("stream", [False, True], ids=["unary", "stream"])
 def test_owned_connection_and_stream(served, stream):
     obs = np.zeros(39, np.float32)
     policy = ServerPolicy(served.address, instruction="reach the goal point", seed=1, stream=stream,

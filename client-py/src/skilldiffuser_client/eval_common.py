@@ -14,6 +14,7 @@ from collections.abc import Callable, Iterator, Mapping
 import numpy as np
 
 from .client import PolicyClient, PolicyInfo
+from .policy import ServerPolicy
 from .skill_stats import format_skills, skill_stats
 
 POLICIES = ("server", "random", "expert")
@@ -135,10 +136,11 @@ def episode_policy(policy: str, *, server: str | None, instruction: str, seed: i
     - ``expert``: ``expert()`` (state → action), built for this episode.
     """
     if policy == "server":
-        with client_for(server).episode(instruction, seed=episode_seed, stream=stream) as ep:
+        with ServerPolicy(client_for(server), instruction, seed=episode_seed, stream=stream,
+                          ddim_steps=ddim_steps) as served:
             def act(obs: np.ndarray, state: np.ndarray) -> tuple[np.ndarray, int | None]:
-                r = ep.plan(obs, ddim_steps=ddim_steps)
-                return r.action, (int(r.skill) if r.replanned else None)
+                action, info = served(obs)
+                return action, (int(info["skill"]) if info["replanned"] else None)
             yield act
     elif policy == "random":
         rng = random_rng(seed, episode_seed, instruction)
