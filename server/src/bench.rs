@@ -235,7 +235,9 @@ fn bench_config(name: &str, args: &BenchArgs, probes: &Probes) -> anyhow::Result
 
 fn store_params(store: &ParamStore, cfg: &ModelConfig) -> anyhow::Result<usize> {
     SkillDiffuser::new(store.var_builder(), cfg, UnetWeights::Ema)?;
-    Ok(store.count(&["ema_unet."]))
+    Ok(store.count(&[&crate::policy::model::names::all_of(
+        crate::policy::model::names::EMA_UNET,
+    )]))
 }
 
 fn print_row(r: &Row) {

@@ -6,7 +6,7 @@
 //! listed in [`super::model`]. Both are readable from Python (`json`, `safetensors`).
 
 use super::config::ModelConfig;
-use super::model::{SkillDiffuser, UnetWeights};
+use super::model::{SkillDiffuser, UnetWeights, names};
 use super::params::ParamStore;
 use super::spec::DataSpec;
 use anyhow::{Context, bail};
@@ -102,16 +102,21 @@ pub struct LoadedModel {
 /// Loads a checkpoint for planning: checks the config, then every tensor's name and shape.
 pub fn load(dir: &Path) -> anyhow::Result<LoadedModel> {
     let config = read_config(dir)?;
-    let store = ParamStore::new(0);
-    let model = SkillDiffuser::new(store.var_builder(), &config.model, UnetWeights::Ema)?;
     let weights = weights_path(dir);
-    store
-        .load(&weights, &["unet."])
-        .context("loading the checkpoint weights")?;
-    let bytes = std::fs::read(&weights)?;
+    let bytes =
+        std::fs::read(&weights).with_context(|| format!("reading {}", weights.display()))?;
     let sha256 = super::language::hex(&Sha256::digest(&bytes));
-    // Rebuild so the modules that cache values at construction (normalisers) see the loaded ones.
-    let model = SkillDiffuser::new(store.var_builder(), &model.cfg, UnetWeights::Ema)?;
+    // One read, one build: the store holds the weights before the model is built on it (the
+    // trained U-Net is not needed for planning, only its EMA). Checking afterwards names every
+    // tensor the config and the file disagree on.
+    let trained_unet = names::all_of(names::UNET);
+    let store = ParamStore::new(0);
+    store.preload_bytes(&bytes, &weights, &[&trained_unet])?;
+    let model = SkillDiffuser::new(store.var_builder(), &config.model, UnetWeights::Ema)
+        .with_context(|| format!("{} does not match its config", weights.display()))?;
+    store
+        .load_bytes(&bytes, &weights, &[&trained_unet])
+        .context("loading the checkpoint weights")?;
     if let Some(vq) = model.vq()
         && !vq.is_initialized()?
     {

@@ -17,6 +17,50 @@ use super::vq::VectorQuantizer;
 use candle_core::Result;
 use candle_nn::VarBuilder;
 
+/// Checkpoint name prefixes, written once: the model builds under them, the trainer groups
+/// parameters and keeps the EMA by them, the loader matches them (renaming one breaks every
+/// shipped checkpoint; `tests/shipped_models.rs` notices).
+pub mod names {
+    /// Observation encoder (images: the CNN or EfficientNet + projection).
+    pub const OBS_ENCODER: &str = "obs_encoder";
+    /// Language + history → continuous skill.
+    pub const SKILL_PREDICTOR: &str = "skill_predictor";
+    /// The skill codebook and its projections.
+    pub const VQ: &str = "vq";
+    /// The baselines' language MLP.
+    pub const LANGUAGE_MLP: &str = "language_mlp";
+    /// The U-Net weights the optimiser trains.
+    pub const UNET: &str = "unet";
+    /// Their moving average, what the planner samples with.
+    pub const EMA_UNET: &str = "ema_unet";
+    /// Latent pair → action.
+    pub const INVERSE_DYNAMICS: &str = "inverse_dynamics";
+    /// Limits of the latents.
+    pub const LATENT_LIMITS: &str = "normalizer.latent";
+    /// Limits of the actions.
+    pub const ACTION_LIMITS: &str = "normalizer.action";
+    /// Scale of the plan displacements.
+    pub const DELTA_LIMITS: &str = "normalizer.delta";
+
+    /// `name` under `prefix`, as the store spells it.
+    pub fn under(prefix: &str, name: &str) -> String {
+        format!("{prefix}.{name}")
+    }
+
+    /// The prefix that selects every parameter under `prefix` (`"unet."`).
+    pub fn all_of(prefix: &str) -> String {
+        format!("{prefix}.")
+    }
+
+    /// The EMA twin of a trained U-Net parameter (`unet.x` → `ema_unet.x`).
+    pub fn ema_of(trained: &str) -> String {
+        let rest = trained
+            .strip_prefix(UNET)
+            .expect("an EMA twin exists only for U-Net parameters: this is a bug");
+        format!("{EMA_UNET}{rest}")
+    }
+}
+
 /// Which copy of the U-Net weights to build.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum UnetWeights {
@@ -30,8 +74,8 @@ impl UnetWeights {
     /// The name prefix of this copy.
     pub fn prefix(self) -> &'static str {
         match self {
-            Self::Trained => "unet",
-            Self::Ema => "ema_unet",
+            Self::Trained => names::UNET,
+            Self::Ema => names::EMA_UNET,
         }
     }
 }
@@ -96,7 +140,7 @@ impl SkillDiffuser {
                 d,
                 cfg.language_mlp_hidden,
                 out,
-                vb.pp("language_mlp"),
+                vb.pp(names::LANGUAGE_MLP),
             )
         };
         let planner = |condition| -> Result<Policy> {
@@ -107,7 +151,7 @@ impl SkillDiffuser {
                     d,
                     cfg.action_dim,
                     &cfg.inverse_dynamics,
-                    vb.pp("inverse_dynamics"),
+                    vb.pp(names::INVERSE_DYNAMICS),
                 )?,
             })
         };
@@ -117,22 +161,43 @@ impl SkillDiffuser {
                     cfg.language.hidden_size,
                     d,
                     &cfg.skill_predictor,
-                    vb.pp("skill_predictor"),
+                    vb.pp(names::SKILL_PREDICTOR),
                 )?,
-                vq: VectorQuantizer::new(s, &cfg.vq, vb.pp("vq"))?,
+                vq: VectorQuantizer::new(s, &cfg.vq, vb.pp(names::VQ))?,
             })?,
             PlannerKind::LangDiffuser => planner(Condition::Language(language_mlp(s)?))?,
             PlannerKind::FlatBc => Policy::Flat(language_mlp(cfg.action_dim)?),
         };
         Ok(Self {
             cfg: cfg.clone(),
-            encoder: ObservationEncoder::new(&cfg.observation, vb.pp("obs_encoder"))?,
+            encoder: ObservationEncoder::new(&cfg.observation, vb.pp(names::OBS_ENCODER))?,
             policy,
-            latent_norm: LimitsNormalizer::new(d, vb.pp("normalizer.latent"))?,
-            action_norm: LimitsNormalizer::new(cfg.action_dim, vb.pp("normalizer.action"))?,
-            delta_norm: LimitsNormalizer::new(d, vb.pp("normalizer.delta"))?,
+            latent_norm: LimitsNormalizer::new(d, vb.pp(names::LATENT_LIMITS))?,
+            action_norm: LimitsNormalizer::new(cfg.action_dim, vb.pp(names::ACTION_LIMITS))?,
+            delta_norm: LimitsNormalizer::new(d, vb.pp(names::DELTA_LIMITS))?,
             schedule: Schedule::new(&cfg.diffusion.schedule),
         })
+    }
+
+    /// Prefixes of what the main optimiser trains (L_VQ + λ·L_diff, or the flat BC loss): the
+    /// codebook itself follows its EMA and is not among them.
+    pub fn main_prefixes() -> Vec<String> {
+        let mut p = vec![
+            names::all_of(names::SKILL_PREDICTOR),
+            names::all_of(names::LANGUAGE_MLP),
+        ];
+        p.extend(
+            VectorQuantizer::TRAINED
+                .iter()
+                .map(|n| names::all_of(&names::under(names::VQ, n))),
+        );
+        p.push(names::all_of(names::UNET));
+        p
+    }
+
+    /// Prefixes of what the inverse-dynamics optimiser trains (L_inv).
+    pub fn inverse_prefixes() -> Vec<String> {
+        vec![names::all_of(names::INVERSE_DYNAMICS)]
     }
 
     /// The skill codebook, if this model has one.

@@ -95,7 +95,41 @@ impl ParamStore {
     /// ignored only if their name starts with one of `optional_prefixes`.
     pub fn load(&self, path: &Path, optional_prefixes: &[&str]) -> anyhow::Result<()> {
         let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-        let file = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| {
+        self.load_bytes(&bytes, path, optional_prefixes)
+    }
+
+    /// Inserts every tensor of a safetensors file (the bytes of `path`) whose name is not under
+    /// one of `skip_prefixes`, so a model built on the store afterwards starts from them (and
+    /// modules that derive values at construction, such as folded BatchNorms, see them).
+    pub fn preload_bytes(
+        &self,
+        bytes: &[u8],
+        path: &Path,
+        skip_prefixes: &[&str],
+    ) -> anyhow::Result<()> {
+        let file = safetensors::SafeTensors::deserialize(bytes).map_err(|e| {
+            anyhow::anyhow!(
+                "{} is truncated or not a safetensors file: {e}",
+                path.display()
+            )
+        })?;
+        for (name, view) in file.tensors() {
+            if !skip_prefixes.iter().any(|p| name.starts_with(p)) {
+                let t = safetensor_to_tensor(&view).with_context(|| format!("tensor `{name}`"))?;
+                self.insert(&name, &t)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// [`Self::load`] from the bytes of `path`, already read.
+    pub fn load_bytes(
+        &self,
+        bytes: &[u8],
+        path: &Path,
+        optional_prefixes: &[&str],
+    ) -> anyhow::Result<()> {
+        let file = safetensors::SafeTensors::deserialize(bytes).map_err(|e| {
             anyhow::anyhow!(
                 "{} is truncated or not a safetensors file: {e}",
                 path.display()

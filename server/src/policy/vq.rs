@@ -79,12 +79,16 @@ fn buffer(vb: &VarBuilder, shape: impl Into<candle_core::Shape>, name: &str) -> 
 }
 
 impl VectorQuantizer {
+    /// The modules trained by gradient (the projections in and out of code space); the codebook
+    /// itself follows its EMA.
+    pub const TRAINED: [&'static str; 2] = ["project_in", "project_out"];
+
     /// Builds the quantiser for skill vectors of size `skill_dim`.
     pub fn new(skill_dim: usize, cfg: &VqConfig, vb: VarBuilder) -> Result<Self> {
         let (n, d) = (cfg.num_codes, cfg.code_dim);
         Ok(Self {
-            project_in: candle_nn::linear(skill_dim, d, vb.pp("project_in"))?,
-            project_out: candle_nn::linear(d, skill_dim, vb.pp("project_out"))?,
+            project_in: candle_nn::linear(skill_dim, d, vb.pp(Self::TRAINED[0]))?,
+            project_out: candle_nn::linear(d, skill_dim, vb.pp(Self::TRAINED[1]))?,
             codebook: buffer(&vb, (n, d), "codebook")?,
             cluster_size: buffer(&vb, n, "cluster_size")?,
             embed_avg: buffer(&vb, (n, d), "embed_avg")?,

@@ -13,6 +13,7 @@ use crate::policy::encoders::{
     EfficientNetLite0, ImageEncoderConfig, ObservationBatch, ObservationConfig, ObservationEncoder,
     Projection, efficientnet, fit_pca,
 };
+use crate::policy::model::names;
 use crate::policy::params::ParamStore;
 use anyhow::bail;
 use candle_core::{DType, Device, Tensor};
@@ -46,7 +47,7 @@ pub fn encode_episodes(
         }
         ObservationConfig::Image(c) => c,
     };
-    let vb = store.var_builder().pp("obs_encoder");
+    let vb = store.var_builder().pp(names::OBS_ENCODER);
     match img.encoder {
         ImageEncoderConfig::LorelCnn { pretrain_steps } => {
             if pretrain_steps > 0 {
@@ -58,7 +59,12 @@ pub fn encode_episodes(
             })
         }
         ImageEncoderConfig::EfficientnetLite0 { blocks } => {
-            efficientnet::insert_pretrained(store, "obs_encoder.backbone", pretrained, blocks)?;
+            efficientnet::insert_pretrained(
+                store,
+                &names::under(names::OBS_ENCODER, "backbone"),
+                pretrained,
+                blocks,
+            )?;
             let net = EfficientNetLite0::new(blocks, vb.pp("backbone"))?;
             let features = encode_all(ds, chosen, cfg, quiet, |x| Ok(net.forward_u8(&x)?))?;
             let (h, w, c) = efficientnet::feature_shape(img.height, img.width, blocks);
@@ -74,8 +80,11 @@ pub fn encode_episodes(
                 .copied()
                 .collect();
             let (mean, weight, kept) = fit_pca(&rows, f, img.latent_dim, 0)?;
-            store.insert("obs_encoder.projection.mean", &mean)?;
-            store.insert("obs_encoder.projection.weight", &weight)?;
+            store.insert(&names::under(names::OBS_ENCODER, "projection.mean"), &mean)?;
+            store.insert(
+                &names::under(names::OBS_ENCODER, "projection.weight"),
+                &weight,
+            )?;
             if !quiet {
                 eprintln!(
                     "PCA {f} → {} on {} frames in {:.1} s: {:.1}% of the variance kept",

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
 #[derive(Serialize, Deserialize)]
-pub(crate) struct TrainerState {
+struct TrainerState {
     pub(crate) step: u64,
     pub(crate) rng: [u64; 4],
     pub(crate) main_t: u64,
@@ -82,4 +82,22 @@ pub(crate) fn keep_checkpoint(out: &Path, step: u64) -> anyhow::Result<()> {
         std::fs::copy(&path, dir.join(name))?;
     }
     Ok(())
+}
+
+/// Restores a run saved by [`save_all`] in `out`: the weights into `store`, both optimisers'
+/// moments and counters; returns the step reached and the generator.
+pub(crate) fn load_resume(
+    out: &Path,
+    store: &ParamStore,
+    main: &mut AdamW,
+    inv: &mut AdamW,
+) -> anyhow::Result<(u64, Rng)> {
+    let tdir = training_dir(out);
+    store.load(&checkpoint::weights_path(out), &[])?;
+    main.load(&tdir.join("optimizer-main.safetensors"))?;
+    inv.load(&tdir.join("optimizer-inverse.safetensors"))?;
+    let st: TrainerState =
+        serde_json::from_str(&std::fs::read_to_string(tdir.join("state.json"))?)?;
+    (main.t, inv.t) = (st.main_t, st.inverse_t);
+    Ok((st.step, Rng::from_state(st.rng)))
 }

@@ -11,15 +11,17 @@ use super::config::{TrainConfig, TrainFile, check_against_data};
 use super::dataset::Dataset;
 use super::latents::encode_episodes;
 use super::progress::Progress;
-use super::snapshot::{CheckpointMeta, TrainerState, keep_checkpoint, save_all, training_dir};
+use super::snapshot::{CheckpointMeta, keep_checkpoint, load_resume, save_all, training_dir};
+use crate::policy::ModelConfig;
 use crate::policy::checkpoint;
 use crate::policy::diffusion;
 use crate::policy::encoders::efficientnet;
 use crate::policy::language::LanguageEncoder;
-use crate::policy::model::{Condition, Policy, SkillDiffuser, UnetWeights};
-use crate::policy::normalizer::LimitsNormalizer;
+use crate::policy::model::{Condition, Policy, SkillDiffuser, UnetWeights, names};
+use crate::policy::normalizer::Limits;
 use crate::policy::params::ParamStore;
 use crate::policy::rng::Rng;
+use crate::policy::spec::DataSpec;
 use anyhow::{Context, bail};
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
@@ -75,17 +77,65 @@ pub struct TrainSummary {
 pub fn train(job: &TrainJob, encoder: &LanguageEncoder) -> anyhow::Result<TrainSummary> {
     let ds = Dataset::open(&job.data)?;
     let spec = ds.manifest.spec();
+    let (model_cfg, tcfg) = configs(job, &spec, encoder)?;
+    let store = ParamStore::new(tcfg.seed);
+    let (data, instructions) = prepare_data(job, encoder, &ds, &model_cfg, &tcfg, &store)?;
+    let model = SkillDiffuser::new(store.var_builder(), &model_cfg, UnetWeights::Trained)?;
+    for (name, var) in store.vars_with_prefix(&[&names::all_of(names::UNET)]) {
+        store.insert(&names::ema_of(&name), var.as_tensor())?;
+    }
+    let params = |lr| AdamWParams {
+        lr,
+        beta1: 0.9,
+        beta2: 0.999,
+        eps: 1e-8,
+        weight_decay: tcfg.weight_decay,
+    };
+    let prefixes =
+        |p: Vec<String>| store.vars_with_prefix(&p.iter().map(String::as_str).collect::<Vec<_>>());
+    let mut run = Run {
+        main_opt: AdamW::new(prefixes(SkillDiffuser::main_prefixes()), params(tcfg.lr))?,
+        inv_opt: AdamW::new(
+            prefixes(SkillDiffuser::inverse_prefixes()),
+            params(tcfg.inverse_lr),
+        )?,
+        rng: Rng::new(tcfg.seed ^ 0x5EED),
+        step: 0,
+    };
+    if job.resume {
+        let resumed = load_resume(&job.out, &store, &mut run.main_opt, &mut run.inv_opt)?;
+        (run.step, run.rng) = resumed;
+    }
+    std::fs::create_dir_all(training_dir(&job.out))?;
+    let meta = CheckpointMeta {
+        model: &model_cfg,
+        training: &tcfg,
+        spec: &spec,
+        fingerprint: ds.fingerprint(),
+        encoder,
+        instructions: &instructions,
+    };
+    run.run(job, &meta, &model, &data, &store)
+}
+
+/// The model and training configs: the checkpoint's on `--resume`, else the config file's
+/// (defaults shaped by the data); `--steps` overrides.
+fn configs(
+    job: &TrainJob,
+    spec: &DataSpec,
+    encoder: &LanguageEncoder,
+) -> anyhow::Result<(ModelConfig, TrainConfig)> {
     let (model_cfg, mut tcfg) = if job.resume {
         let ck =
             checkpoint::read_config(&job.out).context("--resume needs a checkpoint in --out")?;
-        check_against_data(&ck.model, &spec)?;
+        check_against_data(&ck.model, spec)?;
         (
             ck.model,
             serde_json::from_value::<TrainConfig>(ck.training)
                 .context("checkpoint training config")?,
         )
     } else {
-        let f = TrainFile::load(job.config.as_deref(), &spec)?;
+        let f = TrainFile::load(job.config.as_deref(), spec)?;
         (f.model, f.training)
     };
     if let Some(s) = job.steps {
@@ -98,6 +148,19 @@ pub fn train(job: &TrainJob, encoder: &LanguageEncoder) -> anyhow::Result<TrainS
             model_cfg.language.hidden_size
         );
     }
+    Ok((model_cfg, tcfg))
+}
+
+/// The chosen episodes as normalised latents and actions, with their instruction table; stores
+/// the latent, action and displacement limits in `store` (the model reads them when built).
+fn prepare_data(
+    job: &TrainJob,
+    encoder: &LanguageEncoder,
+    ds: &Dataset,
+    model_cfg: &ModelConfig,
+    tcfg: &TrainConfig,
+    store: &ParamStore,
+) -> anyhow::Result<(LatentData, Vec<String>)> {
     let chosen: Vec<usize> = (0..ds.manifest.episodes.len())
         .filter(|&i| tcfg.include_failed || ds.manifest.episodes[i].success)
         .collect();
@@ -107,7 +170,6 @@ pub fn train(job: &TrainJob, encoder: &LanguageEncoder) -> anyhow::Result<TrainS
             job.data.display()
         );
     }
-    // 1. instructions → token table
     let mut instructions: Vec<String> = Vec::new();
     for &i in &chosen {
         let s = &ds.manifest.episodes[i].instruction;
@@ -116,17 +178,15 @@ pub fn train(job: &TrainJob, encoder: &LanguageEncoder) -> anyhow::Result<TrainS
         }
     }
     let table = instruction_table(encoder, &instructions)?;
-    // 2. latents, statistics, the model
-    let store = ParamStore::new(tcfg.seed);
     let pretrained = job
         .image_encoder
         .clone()
         .unwrap_or_else(efficientnet::default_path);
     let latents = encode_episodes(
-        &ds,
+        ds,
         &chosen,
-        &model_cfg,
-        &store,
+        model_cfg,
+        store,
         &pretrained,
         tcfg.seed,
         job.quiet,
@@ -137,28 +197,16 @@ pub fn train(job: &TrainJob, encoder: &LanguageEncoder) -> anyhow::Result<TrainS
         .map(|(l, &i)| Ok((l, ds.actions(i)?)))
         .collect::<anyhow::Result<_>>()?;
     let (d, a) = (model_cfg.observation.latent_dim(), model_cfg.action_dim);
-    let (llo, lhi) = LimitsNormalizer::stats(raw.iter().flat_map(|(l, _)| l.chunks(d)), d);
-    let (alo, ahi) = LimitsNormalizer::stats(raw.iter().flat_map(|(_, x)| x.chunks(a)), a);
-    for (name, v) in [
-        ("latent.min", &llo),
-        ("latent.max", &lhi),
-        ("action.min", &alo),
-        ("action.max", &ahi),
-    ] {
-        store.insert(
-            &format!("normalizer.{name}"),
-            &Tensor::new(v.as_slice(), &Device::Cpu)?,
-        )?;
-    }
-    // Normalise with the statistics just computed, before the model (which also needs the
-    // displacement scale, computed from the normalised latents) exists.
-    let norm = LimitsNormalizer::normalize_rows;
+    let latent_limits = Limits::fit(raw.iter().flat_map(|(l, _)| l.chunks(d)), d);
+    let action_limits = Limits::fit(raw.iter().flat_map(|(_, x)| x.chunks(a)), a);
+    latent_limits.store_into(store, names::LATENT_LIMITS)?;
+    action_limits.store_into(store, names::ACTION_LIMITS)?;
     let episodes = chosen
         .iter()
         .zip(raw)
         .map(|(&i, (l, x))| LatentEpisode {
-            latents: norm(&l, &llo, &lhi),
-            actions: norm(&x, &alo, &ahi),
+            latents: latent_limits.normalize(&l),
+            actions: action_limits.normalize(&x),
             instruction: instructions
                 .iter()
                 .position(|s| *s == ds.manifest.episodes[i].instruction)
@@ -173,109 +221,94 @@ pub fn train(job: &TrainJob, encoder: &LanguageEncoder) -> anyhow::Result<TrainS
             job.data.display()
         );
     }
+    // The displacement scale is measured on the normalised latents, so it comes last.
     data.delta_scale = data.displacement_scale(model_cfg.horizon);
-    let neg: Vec<f32> = data.delta_scale.iter().map(|m| -m).collect();
-    store.insert(
-        "normalizer.delta.min",
-        &Tensor::new(neg.as_slice(), &Device::Cpu)?,
-    )?;
-    store.insert(
-        "normalizer.delta.max",
-        &Tensor::new(data.delta_scale.as_slice(), &Device::Cpu)?,
-    )?;
-    let model = SkillDiffuser::new(store.var_builder(), &model_cfg, UnetWeights::Trained)?;
-    for (name, var) in store.vars_with_prefix(&["unet."]) {
-        store.insert(&format!("ema_{name}"), var.as_tensor())?;
+    Limits {
+        lo: data.delta_scale.iter().map(|m| -m).collect(),
+        hi: data.delta_scale.clone(),
     }
-    // 3. optimisers and state
-    let params = |lr| AdamWParams {
-        lr,
-        beta1: 0.9,
-        beta2: 0.999,
-        eps: 1e-8,
-        weight_decay: tcfg.weight_decay,
-    };
-    let mut main_opt = AdamW::new(
-        store.vars_with_prefix(&[
-            "skill_predictor.",
-            "language_mlp.",
-            "vq.project_in.",
-            "vq.project_out.",
-            "unet.",
-        ]),
-        params(tcfg.lr),
-    )?;
-    let mut inv_opt = AdamW::new(
-        store.vars_with_prefix(&["inverse_dynamics."]),
-        params(tcfg.inverse_lr),
-    )?;
-    let mut rng = Rng::new(tcfg.seed ^ 0x5EED);
-    let mut step = 0u64;
-    let tdir = training_dir(&job.out);
-    if job.resume {
-        store.load(&checkpoint::weights_path(&job.out), &[])?;
-        main_opt.load(&tdir.join("optimizer-main.safetensors"))?;
-        inv_opt.load(&tdir.join("optimizer-inverse.safetensors"))?;
-        let st: TrainerState =
-            serde_json::from_str(&std::fs::read_to_string(tdir.join("state.json"))?)?;
-        (step, rng, main_opt.t, inv_opt.t) =
-            (st.step, Rng::from_state(st.rng), st.main_t, st.inverse_t);
-    }
-    std::fs::create_dir_all(&tdir)?;
-    let meta = CheckpointMeta {
-        model: &model_cfg,
-        training: &tcfg,
-        spec: &spec,
-        fingerprint: ds.fingerprint(),
-        encoder,
-        instructions: &instructions,
-    };
-    // 4. the loop
-    let mut log = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(tdir.join("log.jsonl"))?;
-    let progress = Progress::new(tcfg.steps, step, job.quiet);
-    let started = Instant::now();
-    let mut last = StepLosses::default();
-    while step < tcfg.steps {
-        let lr_scale = ((step + 1) as f64 / tcfg.warmup_steps.max(1) as f64).min(1.0);
-        main_opt.params.lr = tcfg.lr * lr_scale;
-        last = train_step(&model, &data, &tcfg, &mut main_opt, &mut inv_opt, &mut rng)?;
-        step += 1;
-        if step.is_multiple_of(tcfg.ema_every) || step == tcfg.steps {
-            update_ema(
-                &store,
-                if step < tcfg.ema_start {
+    .store_into(store, names::DELTA_LIMITS)?;
+    Ok((data, instructions))
+}
+
+/// The optimisers and generator of a run, and how far it has come.
+struct Run {
+    main_opt: AdamW,
+    inv_opt: AdamW,
+    rng: Rng,
+    step: u64,
+}
+
+impl Run {
+    /// Trains up to `training.steps`, logging, updating the EMA and saving as configured.
+    fn run(
+        &mut self,
+        job: &TrainJob,
+        meta: &CheckpointMeta,
+        model: &SkillDiffuser,
+        data: &LatentData,
+        store: &ParamStore,
+    ) -> anyhow::Result<TrainSummary> {
+        let tcfg = meta.training;
+        let mut log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(training_dir(&job.out).join("log.jsonl"))?;
+        let progress = Progress::new(tcfg.steps, self.step, job.quiet);
+        let started = Instant::now();
+        let mut last = StepLosses::default();
+        while self.step < tcfg.steps {
+            let lr_scale = ((self.step + 1) as f64 / tcfg.warmup_steps.max(1) as f64).min(1.0);
+            self.main_opt.params.lr = tcfg.lr * lr_scale;
+            last = train_step(
+                model,
+                data,
+                tcfg,
+                &mut self.main_opt,
+                &mut self.inv_opt,
+                &mut self.rng,
+            )?;
+            self.step += 1;
+            let (step, end) = (self.step, self.step == tcfg.steps);
+            if step.is_multiple_of(tcfg.ema_every) || end {
+                let decay = if step < tcfg.ema_start {
                     0.0
                 } else {
                     tcfg.ema_decay
-                },
-            )?;
-        }
-        if step.is_multiple_of(tcfg.log_every) || step == tcfg.steps {
-            let line = serde_json::json!({"step": step, "loss_diffusion": last.diffusion, "loss_commitment": last.commitment,
-                "loss_inverse": last.inverse, "codes_used": last.codes_used, "lr": main_opt.params.lr,
-                "elapsed_s": started.elapsed().as_secs_f64()});
-            writeln!(log, "{line}")?;
-            progress.log(step, &last);
-        }
-        progress.tick(step, &last);
-        if (tcfg.checkpoint_every > 0 && step.is_multiple_of(tcfg.checkpoint_every))
-            || step == tcfg.steps
-        {
-            save_all(&job.out, &meta, &store, &main_opt, &inv_opt, step, &rng)?;
-            if tcfg.keep_checkpoints {
-                keep_checkpoint(&job.out, step)?;
+                };
+                update_ema(store, decay)?;
+            }
+            if step.is_multiple_of(tcfg.log_every) || end {
+                let line = serde_json::json!({"step": step, "loss_diffusion": last.diffusion,
+                    "loss_commitment": last.commitment, "loss_inverse": last.inverse,
+                    "codes_used": last.codes_used, "lr": self.main_opt.params.lr,
+                    "elapsed_s": started.elapsed().as_secs_f64()});
+                writeln!(log, "{line}")?;
+                progress.log(step, &last);
+            }
+            progress.tick(step, &last);
+            if (tcfg.checkpoint_every > 0 && step.is_multiple_of(tcfg.checkpoint_every)) || end {
+                save_all(
+                    &job.out,
+                    meta,
+                    store,
+                    &self.main_opt,
+                    &self.inv_opt,
+                    step,
+                    &self.rng,
+                )?;
+                if tcfg.keep_checkpoints {
+                    keep_checkpoint(&job.out, step)?;
+                }
             }
         }
+        progress.finish();
+        Ok(TrainSummary {
+            steps: self.step,
+            seconds: started.elapsed().as_secs_f64(),
+            last,
+        })
     }
-    progress.finish();
-    Ok(TrainSummary {
-        steps: step,
-        seconds: started.elapsed().as_secs_f64(),
-        last,
-    })
 }
 
 fn train_step(
@@ -370,9 +403,9 @@ fn train_step(
 
 /// `ema ← decay·ema + (1 − decay)·w` for every U-Net weight (decay 0: a copy).
 fn update_ema(store: &ParamStore, decay: f64) -> anyhow::Result<()> {
-    for (name, var) in store.vars_with_prefix(&["unet."]) {
+    for (name, var) in store.vars_with_prefix(&[&names::all_of(names::UNET)]) {
         let ema = store
-            .get(&format!("ema_{name}"))
+            .get(&names::ema_of(&name))
             .expect("EMA created with the model: this is a bug");
         let v = ((ema.as_tensor() * decay)? + (var.as_tensor() * (1.0 - decay))?)?;
         ema.set(&v)?;

@@ -102,13 +102,14 @@ impl LowLevel<'_> {
                 &mut refs,
             )?
         };
+        let delta_limits = model.delta_norm.limits()?;
         for ((j, &i), plan) in replan.iter().enumerate().zip(plans.to_vec3::<f32>()?) {
             let s = &mut states[i];
             s.rng = rngs[j].clone();
             let absolute = plan
                 .iter()
                 .flat_map(|delta| {
-                    let delta = model.delta_norm.unnormalize_vec(delta);
+                    let delta = delta_limits.unnormalize(delta);
                     latents[i]
                         .iter()
                         .zip(delta)
@@ -134,6 +135,7 @@ impl LowLevel<'_> {
         latents: &[Vec<f32>],
     ) -> Result<Vec<Vec<f32>>> {
         let (h, d) = (model.cfg.horizon, model.cfg.observation.latent_dim());
+        let delta_limits = model.delta_norm.limits()?;
         let mut next = Vec::with_capacity(states.len() * d);
         for (s, z) in states.iter().zip(latents) {
             let p = s
@@ -146,7 +148,7 @@ impl LowLevel<'_> {
                 .zip(z)
                 .map(|(a, b)| a - b)
                 .collect();
-            next.extend(model.delta_norm.normalize_vec(&delta));
+            next.extend(delta_limits.normalize(&delta));
         }
         let b = states.len();
         let cur = Tensor::from_vec(latents.concat(), (b, d), &Device::Cpu)?;

@@ -219,29 +219,7 @@ pub fn plan_step(
     if inputs.is_empty() {
         return Ok((Vec::new(), times));
     }
-    let d = model.cfg.observation.latent_dim();
-    // 1. encode and normalise the observations
-    let t0 = Instant::now();
-    let raw = model.encoder.encode(&observation_batch(&inputs)?)?;
-    let latents = model.latent_norm.normalize(&raw)?.to_vec2::<f32>()?;
-    times.encode_ns = t0.elapsed().as_nanos() as u64;
-    let mut states: Vec<EpisodeState> = Vec::with_capacity(inputs.len());
-    let mut replan = Vec::new();
-    for (i, inp) in inputs.iter().enumerate() {
-        let mut s = inp.episode.clone();
-        s.history.push_back((s.step, latents[i].clone()));
-        while s.history.len() > model.cfg.skill_predictor.context {
-            s.history.pop_front();
-        }
-        let stale = s
-            .plan
-            .as_ref()
-            .is_none_or(|p| s.step - p.made_at >= model.cfg.replan_every as u64);
-        if stale || inp.force_replan {
-            replan.push(i);
-        }
-        states.push(s);
-    }
+    let (latents, mut states, mut replan) = observe(model, &inputs, &mut times)?;
     let actions = match &model.policy {
         Policy::Planner {
             condition,
@@ -282,27 +260,67 @@ pub fn plan_step(
             actions
         }
     };
-    let b = states.len();
-    // 4. un-normalise, clip, advance
+    Ok((advance(model, states, actions, &replan)?, times))
+}
+
+/// What [`observe`] returns: the normalised latents, the episodes with them in their history, and
+/// the indices of the episodes that replan.
+type Observed = (Vec<Vec<f32>>, Vec<EpisodeState>, Vec<usize>);
+
+/// Encodes and normalises the observations, appends them to each episode's history and lists
+/// the episodes whose plan is stale (or that asked to replan).
+fn observe(
+    model: &SkillDiffuser,
+    inputs: &[StepInput],
+    times: &mut StageTimes,
+) -> Result<Observed> {
+    let t0 = Instant::now();
+    let raw = model.encoder.encode(&observation_batch(inputs)?)?;
+    let latents = model.latent_norm.normalize(&raw)?.to_vec2::<f32>()?;
+    times.encode_ns = t0.elapsed().as_nanos() as u64;
+    let mut states: Vec<EpisodeState> = Vec::with_capacity(inputs.len());
+    let mut replan = Vec::new();
+    for (i, inp) in inputs.iter().enumerate() {
+        let mut s = inp.episode.clone();
+        s.history.push_back((s.step, latents[i].clone()));
+        while s.history.len() > model.cfg.skill_predictor.context {
+            s.history.pop_front();
+        }
+        let stale = s
+            .plan
+            .as_ref()
+            .is_none_or(|p| s.step - p.made_at >= model.cfg.replan_every as u64);
+        if stale || inp.force_replan {
+            replan.push(i);
+        }
+        states.push(s);
+    }
+    Ok((latents, states, replan))
+}
+
+/// Un-normalises and clips the actions, un-normalises the plans and advances every episode.
+fn advance(
+    model: &SkillDiffuser,
+    states: Vec<EpisodeState>,
+    actions: Vec<Vec<f32>>,
+    replan: &[usize],
+) -> Result<Vec<StepOutput>> {
     let (lo, hi) = (&model.cfg.action_low, &model.cfg.action_high);
+    let (action_limits, latent_limits) = (model.action_norm.limits()?, model.latent_norm.limits()?);
+    let flags = replan_flags(states.len(), replan);
     let outputs = states
         .into_iter()
         .zip(actions)
-        .zip(&replan_flags(b, &replan))
+        .zip(&flags)
         .map(|((mut s, a), &replanned)| {
-            let action: Vec<f32> = model
-                .action_norm
-                .unnormalize_vec(&a)
+            let action: Vec<f32> = action_limits
+                .unnormalize(&a)
                 .iter()
                 .enumerate()
                 .map(|(i, v)| v.clamp(lo[i], hi[i]))
                 .collect();
             let p = s.plan.as_ref().expect("planned above: this is a bug");
-            let plan = p
-                .latents
-                .chunks(d)
-                .flat_map(|r| model.latent_norm.unnormalize_vec(r))
-                .collect();
+            let plan = latent_limits.unnormalize(&p.latents);
             let skill = p.skill;
             s.step += 1;
             StepOutput {
@@ -314,7 +332,7 @@ pub fn plan_step(
             }
         })
         .collect();
-    Ok((outputs, times))
+    Ok(outputs)
 }
 
 fn replan_flags(b: usize, replan: &[usize]) -> Vec<bool> {
