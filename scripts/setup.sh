@@ -9,6 +9,6 @@ if command -v apt-get >/dev/null && [[ $(id -u) -eq 0 ]]; then
   DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
     libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 >/dev/null
 fi
-python3 -m pip install -q -e "client-py[sim,plots,dev,minari]"
+python3 -m pip install -q -e "client-py[sim,plots,dev,minari,ray]"
 bash scripts/setup-encoder.sh
 RAYON_NUM_THREADS=1 cargo build --release

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from skilldiffuser_client import cli, eval_common
-from skilldiffuser_client.client import PolicyInfo
+from skilldiffuser_client.client import PlanResult, PolicyClient, PolicyInfo
 from skilldiffuser_client.envs import MT10_TASKS
 from skilldiffuser_client.eval_common import episode_policy
 from skilldiffuser_client.evaluate import EvalConfig, evaluate_mt10
@@ -132,10 +132,15 @@ class _FakeEpisode:
     def __exit__(self, *exc):
         return False
 
+    episode_id = "fake-episode"
+
+    def close(self):
+        pass
+
     def plan(self, obs, ddim_steps=None):
         t, self.t = self.t, self.t + 1
-        return SimpleNamespace(action=np.zeros(4, dtype=np.float32), skill=(t // 2) % 3,
-                               replanned=t % 2 == 0)
+        return PlanResult(action=np.zeros(4, dtype=np.float32), skill=(t // 2) % 3, replanned=t % 2 == 0,
+                          planned_latents=np.zeros((4, 39), dtype=np.float32), step=t, seed=0, timing_ns={})
 
 
 def test_mt10_server_path(monkeypatch, eval_benchmark, tmp_path, capsys):
@@ -146,9 +151,17 @@ def test_mt10_server_path(monkeypatch, eval_benchmark, tmp_path, capsys):
                       raw=SimpleNamespace(server_version="t", default_sampler="ddim", weights="f32"))
     seeds = []
 
+    class FakeClient(PolicyClient):  # a PolicyClient to ServerPolicy, with no connection
+        def __init__(self):
+            pass
+
+        def episode(self, instruction, seed=None, *, stream=False, **kwargs):
+            seeds.append(seed)
+            return _FakeEpisode()
+
     def client_for(address):
         assert address == "fake:1"
-        return SimpleNamespace(episode=lambda ins, seed, stream: seeds.append(seed) or _FakeEpisode())
+        return FakeClient()
 
     monkeypatch.setattr(eval_common, "server_info", lambda address: info)
     monkeypatch.setattr(eval_common, "client_for", client_for)

@@ -48,6 +48,7 @@ def _collect_task(args: tuple[CollectConfig, str]) -> list[tuple[Recorded, np.nd
                 env.close()
             env = Mt10Env(task, benches[bseed], cfg.observation, cfg.camera, cfg.size)
             expert = scripted_expert(task, env.action_low, env.action_high)
+        assert env is not None and expert is not None
         obs, state = env.reset(i % 50)
         observations, actions, states, success = [], [], [], False
         while True:

@@ -77,7 +77,7 @@ def play_episode(env: LorelEnv, rng: np.random.Generator, biased: bool
         if expert is None:
             a = np.clip(rng.uniform(-1.0, 1.0, 4), -1.0, 1.0).astype(np.float32)
         else:
-            a = expert.act(state) + rng.uniform(-BIAS_NOISE, BIAS_NOISE, 4)
+            a = (expert.act(state) + rng.uniform(-BIAS_NOISE, BIAS_NOISE, 4)).astype(np.float32)
             a = np.clip(a, -1.0, 1.0).astype(np.float32)
             expert.executed(a)
         observations.append(obs)

@@ -58,7 +58,7 @@ def server_info(address: str) -> PolicyInfo:
         client.close()
 
 
-def server_json(info: PolicyInfo, address: str) -> dict:
+def server_json(info: PolicyInfo, address: str | None) -> dict:
     """The server block of results.json."""
     return dict(address=address, model_id=info.model_id, checkpoint_sha256=info.checkpoint_sha256,
                 server_version=info.raw.server_version, observation_kind=info.observation_kind,
@@ -136,6 +136,8 @@ def episode_policy(policy: str, *, server: str | None, instruction: str, seed: i
     - ``expert``: ``expert()`` (state → action), built for this episode.
     """
     if policy == "server":
+        if not server:
+            raise ValueError("policy 'server' needs a server address")
         with ServerPolicy(client_for(server), instruction, seed=episode_seed, stream=stream,
                           ddim_steps=ddim_steps) as served:
             def act(obs: np.ndarray, state: np.ndarray) -> tuple[np.ndarray, int | None]:

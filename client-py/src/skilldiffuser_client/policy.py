@@ -39,7 +39,7 @@ class ServerPolicy:
                  seed: int | None = None, stream: bool = False, ddim_steps: int | None = None,
                  ready_timeout: float = 120.0):
         self._owns_client = not isinstance(server, PolicyClient)
-        self.client = PolicyClient(server) if self._owns_client else server
+        self.client = server if isinstance(server, PolicyClient) else PolicyClient(server)
         if self._owns_client:
             try:
                 self.client.wait_ready(timeout=ready_timeout)

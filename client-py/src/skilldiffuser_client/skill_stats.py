@@ -68,7 +68,8 @@ def contingency(labels: Sequence[Hashable], codes: Sequence[int], num_codes: int
     columns the codes ``0 .. num_codes-1``."""
     rows = {lab: i for i, lab in enumerate(dict.fromkeys(labels))}
     table = np.zeros((len(rows), num_codes), dtype=np.int64)
-    np.add.at(table, ([rows[lab] for lab in labels], np.asarray(codes, dtype=np.int64)), 1)
+    np.add.at(table, (np.asarray([rows[lab] for lab in labels], dtype=np.int64),
+                      np.asarray(codes, dtype=np.int64)), 1)
     return table
 
 

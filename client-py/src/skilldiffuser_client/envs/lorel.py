@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -87,7 +88,7 @@ class LorelEnv:
         self._hand = self.model.body("hand").id
         self._claws = (self.model.body("rightclaw").id, self.model.body("leftclaw").id)
         self._mocap = int(self.model.body_mocapid[self.model.body("mocap").id])
-        self._renderers: dict[int, object] = {}
+        self._renderers: dict[int, Any] = {}  # mujoco.Renderer
         fast_rendering(self.model, size)  # also for figures rendered from a state environment
         self.rng = np.random.default_rng()
         self.steps = 0
@@ -211,7 +212,7 @@ class LorelEnv:
         self.reset(rng)
         self._hold_hand(np.asarray(hand, dtype=np.float64), 50)
         fixed = {n: (joints[f"{n}_x"], joints[f"{n}_y"]) for n in MUG_SLICES if f"{n}_x" in joints}
-        values = self._mug_positions(rng, fixed, avoid=tuple(hand[:2]))
+        values = self._mug_positions(rng, fixed, avoid=(float(hand[0]), float(hand[1])))
         values.update({k: v for k, v in joints.items() if "mug" not in k})
         self._set_joints(values)
         self._mj.mj_step(self.model, self.data, nstep=50)

@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -138,7 +139,8 @@ def _mug(motion: Motion, state: np.ndarray) -> list[Waypoint]:
     if push0[1] == 0.0:
         pushes += [np.array([push0[0] * math.cos(math.radians(d)), math.sin(math.radians(d))])
                    for d in (25, 45, 60)]
-    best, best_room = None, -math.inf
+    best: tuple[np.ndarray, Any] | None = None  # (push direction, via point or None)
+    best_room = -math.inf
     for push in pushes:
         start = mug - reach * push
         # the pushed mug's own path, as far as it must go along the wanted axis (+1 cm)
@@ -154,6 +156,7 @@ def _mug(motion: Motion, state: np.ndarray) -> list[Waypoint]:
                 break
         if best_room >= 0.0:
             break
+    assert best is not None, "pushes is never empty; this is a bug"
     push, via = best
     travel = 0.07 / max(abs(float(push @ np.asarray(push0))), 0.5)
 
@@ -162,9 +165,9 @@ def _mug(motion: Motion, state: np.ndarray) -> list[Waypoint]:
 
     # Down to pushing height first, then travel there: no height clears both the mugs (pads) and
     # the faucet handle (the gripper's base), so the route goes round them instead.
-    route = [Waypoint(_fixed(*hand, PUSH_Z), 0.03, 0.02)]
+    route = [Waypoint(_fixed(hand[0], hand[1], PUSH_Z), 0.03, 0.02)]
     if via is not None:
-        route.append(Waypoint(_fixed(*via, PUSH_Z), 0.03))
+        route.append(Waypoint(_fixed(via[0], via[1], PUSH_Z), 0.03))
     return [*route, Waypoint(on_mug(-reach * push, PUSH_Z), 0.015),
             Waypoint(on_mug(travel * push, PUSH_Z), 0.0)]
 

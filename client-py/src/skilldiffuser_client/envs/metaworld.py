@@ -135,7 +135,8 @@ def scripted_expert(task: str, low: np.ndarray, high: np.ndarray) -> Callable[[n
     clips them, so the clipped action is the one taken (and what a demonstration records)."""
     from metaworld.policies import ENV_POLICY_MAP  # noqa: PLC0415 — heavy import
 
-    policy = ENV_POLICY_MAP[task]()
+    policy_class: Any = ENV_POLICY_MAP[task]  # typed as the abstract base
+    policy = policy_class()
     return lambda state: np.clip(policy.get_action(state), low, high).astype(np.float32)
 
 
