@@ -59,7 +59,7 @@ def test_lorel_instructions_file(tmp_path, capsys):
 def test_bad_instructions_file(tmp_path, content, message):
     path = tmp_path / "ins.json"
     path.write_text(content)
-    with pytest.raises((SystemExit, ValueError), match=message):
+    with pytest.raises(SystemExit, match=message):
         cli.eval_main(["lorel", "--policy", "random", "--repeats", "1", "--workers", "1",
                        "--instructions", str(path), "--out", str(tmp_path / "o")])
 

@@ -69,7 +69,7 @@ POLICY_HELP = ("what acts: the served model (default), uniform random actions, o
 
 def _suites():
     """The evaluation suites, one subcommand each."""
-    from .evaluate import Mt10Suite  # noqa: PLC0415 — heavy imports only when evaluating
+    from .evaluate import Mt10Suite  # noqa: PLC0415 — simulator imports: not for skilldiffuser-collect
     from .evaluate_lorel import LorelComposeSuite, LorelSuite  # noqa: PLC0415
 
     return {s.name: s for s in (Mt10Suite, LorelSuite, LorelComposeSuite)}
@@ -116,11 +116,13 @@ def eval_main(argv: list[str] | None = None) -> int:
 
             fields["instructions"] = load_instructions(fields["instructions"])
         cfg = suite.config_from_args(fields)
+        run = suite(cfg)
+        run.episodes()  # unknown tasks, categories or phrasings: a message, not a traceback
     except ValueError as e:
         raise SystemExit(f"skilldiffuser-eval {a.suite}: {e}") from e
     from .runner import evaluate  # noqa: PLC0415
 
-    evaluate(suite(cfg))
+    evaluate(run)
     suite.after(cfg, a)
     return 0
 
