@@ -172,7 +172,7 @@ pub fn run(args: &BenchServeArgs) -> anyhow::Result<()> {
             .clone()
             .unwrap_or_else(crate::policy::language::default_dir);
         let mut cfg = ServeConfig::new(args.checkpoint.clone(), enc);
-        cfg.max_batch_size = 64;
+        cfg.limits.max_batch_size = 64;
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
         let addr = format!("http://{}", listener.local_addr()?);
         let (stop, stopped) = tokio::sync::oneshot::channel::<()>();

@@ -3,9 +3,8 @@
 use clap::{Parser, Subcommand};
 use skilldiffuser::bench::BenchArgs;
 use skilldiffuser::policy::language::{LanguageEncoder, default_dir};
-use skilldiffuser::policy::packed::WeightPrecision;
 use skilldiffuser::serve::ServeConfig;
-use skilldiffuser::train::{TrainJob, train};
+use skilldiffuser::train::{TrainJob, model_config, train};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -36,13 +35,9 @@ enum Command {
 /// `skilldiffuser serve`.
 #[derive(clap::Args)]
 struct ServeArgs {
-    /// Checkpoint directory (config.json + model.safetensors).
-    #[arg(
-        long,
-        env = "SKILLDIFFUSER_CHECKPOINT",
-        default_value = "models/mt10-state"
-    )]
-    checkpoint: PathBuf,
+    /// What to serve and how (the flags are the config's own: `serve::ServeConfig`).
+    #[command(flatten)]
+    cfg: ServeConfig,
     /// gRPC address. Binds loopback unless told otherwise.
     #[arg(long, env = "SKILLDIFFUSER_ADDR", default_value = "127.0.0.1:50051")]
     addr: String,
@@ -53,53 +48,6 @@ struct ServeArgs {
         default_value = "127.0.0.1:9090"
     )]
     metrics_addr: String,
-    /// Language encoder directory (default: where scripts/setup-encoder.sh installs it).
-    #[arg(long, env = "SKILLDIFFUSER_LANGUAGE_ENCODER")]
-    language_encoder: Option<PathBuf>,
-    /// Most live episodes; StartEpisode beyond it gets RESOURCE_EXHAUSTED.
-    #[arg(long, env = "SKILLDIFFUSER_MAX_EPISODES", default_value_t = 1024)]
-    max_episodes: usize,
-    /// Seconds an idle episode lives before it is evicted.
-    #[arg(long, env = "SKILLDIFFUSER_EPISODE_TTL_SECS", default_value_t = 600.0)]
-    episode_ttl_secs: f64,
-    /// Most episodes computed together in one planner call.
-    #[arg(long, env = "SKILLDIFFUSER_MAX_BATCH_SIZE", default_value_t = 64)]
-    max_batch_size: usize,
-    /// Extra wait, in milliseconds, for concurrent steps to join a batch. 0: a batch is
-    /// whatever queued while the model computed the previous one (no added latency when idle).
-    #[arg(long, env = "SKILLDIFFUSER_MAX_BATCH_WAIT_MS", default_value_t = 0.0)]
-    max_batch_wait_ms: f64,
-    /// Most requests in flight; beyond it, RESOURCE_EXHAUSTED.
-    #[arg(long, env = "SKILLDIFFUSER_MAX_IN_FLIGHT", default_value_t = 1024)]
-    max_in_flight: usize,
-    /// Longest instruction, in bytes.
-    #[arg(
-        long,
-        env = "SKILLDIFFUSER_MAX_INSTRUCTION_BYTES",
-        default_value_t = 1024
-    )]
-    max_instruction_bytes: usize,
-    /// Largest gRPC message, in bytes.
-    #[arg(long, env = "SKILLDIFFUSER_MAX_MESSAGE_BYTES", default_value_t = 8 << 20)]
-    max_message_bytes: usize,
-    /// Warm-up plans before health reports SERVING.
-    #[arg(long, env = "SKILLDIFFUSER_WARMUP_RUNS", default_value_t = 1)]
-    warmup_runs: usize,
-    /// Precision of the planning U-Net's weights (bf16 halves the bytes streamed per denoising
-    /// step; see docs/speed.md for its cost in plan error and success).
-    #[arg(long, env = "SKILLDIFFUSER_WEIGHTS", value_enum, default_value_t = WeightPrecision::F32)]
-    weights: WeightPrecision,
-    /// Default sampler instead of the checkpoint's: `ddpm` or `ddim:K` (requests may still
-    /// choose their own).
-    #[arg(long, env = "SKILLDIFFUSER_SAMPLER")]
-    sampler: Option<skilldiffuser::policy::Sampler>,
-    /// Seconds in-flight requests and open streams get after SIGTERM/ctrl-c.
-    #[arg(
-        long,
-        env = "SKILLDIFFUSER_SHUTDOWN_GRACE_SECS",
-        default_value_t = 10.0
-    )]
-    shutdown_grace_secs: f64,
     /// Log format.
     #[arg(
         long,
@@ -229,26 +177,15 @@ async fn shutdown_signal() {
 
 fn serve(a: ServeArgs) -> anyhow::Result<()> {
     init_logs(a.log_format);
-    if !a.checkpoint.join("config.json").exists() {
+    let cfg = a.cfg;
+    if !cfg.checkpoint.join("config.json").exists() {
         anyhow::bail!(
             "no checkpoint at {} — train one with `skilldiffuser train --data DIR --out {}` (see README), \
              or pass --checkpoint DIR",
-            a.checkpoint.display(),
-            a.checkpoint.display()
+            cfg.checkpoint.display(),
+            cfg.checkpoint.display()
         );
     }
-    let mut cfg = ServeConfig::new(a.checkpoint, a.language_encoder.unwrap_or_else(default_dir));
-    cfg.max_episodes = a.max_episodes;
-    cfg.episode_ttl = std::time::Duration::from_secs_f64(a.episode_ttl_secs);
-    cfg.max_batch_size = a.max_batch_size;
-    cfg.max_batch_wait = std::time::Duration::from_secs_f64(a.max_batch_wait_ms / 1e3);
-    cfg.max_in_flight = a.max_in_flight;
-    cfg.max_instruction_bytes = a.max_instruction_bytes;
-    cfg.max_message_bytes = a.max_message_bytes;
-    cfg.warmup_runs = a.warmup_runs;
-    cfg.weights = a.weights;
-    cfg.sampler = a.sampler;
-    cfg.shutdown_grace = std::time::Duration::from_secs_f64(a.shutdown_grace_secs);
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()
@@ -276,7 +213,6 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Serve(a) => serve(a),
         Command::Train(a) => {
-            let enc = LanguageEncoder::load(&a.language_encoder.unwrap_or_else(default_dir), 64)?;
             let job = TrainJob {
                 data: a.data,
                 config: a.config,
@@ -286,6 +222,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 quiet: a.quiet,
                 image_encoder: a.image_encoder,
             };
+            let max_tokens = model_config(&job)?.language.max_tokens;
+            let enc =
+                LanguageEncoder::load(&a.language_encoder.unwrap_or_else(default_dir), max_tokens)?;
             let s = train(&job, &enc)?;
             eprintln!(
                 "trained {} steps in {:.0} s (diffusion {:.4}, commitment {:.4}, inverse {:.4}); checkpoint: {}",

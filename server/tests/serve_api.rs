@@ -166,9 +166,9 @@ async fn an_episode_from_start_to_end() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_input_gets_a_precise_status_and_the_server_keeps_serving() {
     let server = Server::start(|c| {
-        c.max_episodes = 3;
-        c.max_instruction_bytes = 300;
-        c.max_message_bytes = 64 << 10;
+        c.limits.max_episodes = 3;
+        c.limits.max_instruction_bytes = 300;
+        c.limits.max_message_bytes = 64 << 10;
     })
     .await;
     let mut c = server.client().await;

@@ -11,7 +11,7 @@ use tonic::transport::Channel;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn idle_episodes_are_evicted_and_counted() {
-    let server = Server::start(|c| c.episode_ttl = Duration::from_millis(300)).await;
+    let server = Server::start(|c| c.limits.episode_ttl = Duration::from_millis(300)).await;
     let mut c = server.client().await;
     start_episode(&mut c, "idle", common::LEFT, 1).await;
     c.plan(step("idle", 0.0)).await.unwrap();

@@ -54,7 +54,11 @@ fn shipped_dirs() -> Vec<PathBuf> {
         .filter(|p| p.join("config.json").exists())
         .collect();
     dirs.sort();
-    assert!(!dirs.is_empty(), "no checkpoints under {}", models.display());
+    assert!(
+        !dirs.is_empty(),
+        "no checkpoints under {}",
+        models.display()
+    );
     dirs
 }
 
@@ -96,7 +100,11 @@ fn run(dir: &Path) -> RecordedModel {
             .unwrap_or_else(|e| panic!("{}: {e:#}", dir.display()))
             .0
             .remove(0);
-        assert!(out.action.iter().all(|a| a.is_finite()), "{}", dir.display());
+        assert!(
+            out.action.iter().all(|a| a.is_finite()),
+            "{}",
+            dir.display()
+        );
         episode = out.episode;
         steps.push(RecordedStep {
             skill: out.skill,
@@ -121,14 +129,23 @@ fn every_shipped_checkpoint_plans_as_recorded() {
     let avx512f = std::arch::is_x86_feature_detected!("avx512f");
     let measured: BTreeMap<String, RecordedModel> = shipped_dirs()
         .iter()
-        .map(|d| (d.file_name().unwrap().to_string_lossy().into_owned(), run(d)))
+        .map(|d| {
+            (
+                d.file_name().unwrap().to_string_lossy().into_owned(),
+                run(d),
+            )
+        })
         .collect();
     if std::env::var_os("SKILLDIFFUSER_BLESS").is_some() {
         let fixture = Fixture {
             avx512f,
             models: measured,
         };
-        std::fs::write(fixture_path(), serde_json::to_string_pretty(&fixture).unwrap()).unwrap();
+        std::fs::write(
+            fixture_path(),
+            serde_json::to_string_pretty(&fixture).unwrap(),
+        )
+        .unwrap();
         return;
     }
     let fixture: Fixture = serde_json::from_slice(&std::fs::read(fixture_path()).unwrap())
@@ -146,14 +163,26 @@ fn every_shipped_checkpoint_plans_as_recorded() {
             "{name}: weights changed since the fixture was written (bless it if retrained)"
         );
         for (k, (g, w)) in got.steps.iter().zip(&want.steps).enumerate() {
-            assert_eq!((g.skill, g.replanned), (w.skill, w.replanned), "{name} step {k}");
+            assert_eq!(
+                (g.skill, g.replanned),
+                (w.skill, w.replanned),
+                "{name} step {k}"
+            );
             if avx512f == fixture.avx512f {
                 assert_eq!(bits(&g.plan), bits(&w.plan), "{name} step {k}: plan");
                 assert_eq!(bits(&g.action), bits(&w.action), "{name} step {k}: action");
             } else {
                 // Other kernels round differently; the plans must still agree closely.
-                for (a, b) in g.plan.iter().chain(&g.action).zip(w.plan.iter().chain(&w.action)) {
-                    assert!((a - b).abs() <= 1e-3 * (1.0 + b.abs()), "{name} step {k}: {a} vs {b}");
+                for (a, b) in g
+                    .plan
+                    .iter()
+                    .chain(&g.action)
+                    .zip(w.plan.iter().chain(&w.action))
+                {
+                    assert!(
+                        (a - b).abs() <= 1e-3 * (1.0 + b.abs()),
+                        "{name} step {k}: {a} vs {b}"
+                    );
                 }
             }
         }

@@ -26,13 +26,21 @@ pub struct EncoderIdentity {
     pub sha256: String,
 }
 
-/// Contents of `config.json`.
+/// Contents of `config.json`: the model's config and where it came from.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct CheckpointConfig {
     /// [`FORMAT_VERSION`] when written.
     pub format_version: u32,
     /// The model.
     pub model: ModelConfig,
+    /// Everything else (flattened: the file keeps one level).
+    #[serde(flatten)]
+    pub provenance: Provenance,
+}
+
+/// What a checkpoint was trained on and with; a loaded model keeps this beside its config.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Provenance {
     /// The training settings it was trained with (kept as JSON: the trainer owns their type).
     pub training: serde_json::Value,
     /// What it was trained on.
@@ -93,8 +101,8 @@ pub fn save(dir: &Path, cfg: &CheckpointConfig, store: &ParamStore) -> anyhow::R
 pub struct LoadedModel {
     /// The model (sampling with the EMA U-Net).
     pub model: SkillDiffuser,
-    /// Its `config.json`.
-    pub config: CheckpointConfig,
+    /// Its `config.json` but the model's config (which the model holds: `model.cfg`).
+    pub provenance: Provenance,
     /// sha256 of `model.safetensors`.
     pub sha256: String,
 }
@@ -127,7 +135,7 @@ pub fn load(dir: &Path) -> anyhow::Result<LoadedModel> {
     }
     Ok(LoadedModel {
         model,
-        config,
+        provenance: config.provenance,
         sha256,
     })
 }

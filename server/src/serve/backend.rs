@@ -6,6 +6,7 @@
 //! property of the design instead of a lock. Commands carry a `oneshot` for the reply.
 
 use super::error::ServeError;
+use crate::policy::ModelConfig;
 use crate::policy::checkpoint::{self, LoadedModel};
 use crate::policy::language::{InstructionEmbedding, LanguageEncoder};
 use crate::policy::packed::WeightPrecision;
@@ -19,8 +20,10 @@ use tokio::sync::{mpsc, oneshot, watch};
 /// What identifies and describes the served model, known once it has loaded.
 #[derive(Clone)]
 pub struct ModelInfo {
-    /// The checkpoint's config.json.
-    pub config: checkpoint::CheckpointConfig,
+    /// The served model's config (the checkpoint's, with `--sampler` applied).
+    pub model: ModelConfig,
+    /// Where the checkpoint came from.
+    pub provenance: checkpoint::Provenance,
     /// sha256 of model.safetensors.
     pub sha256: String,
     /// The checkpoint directory's name.
@@ -167,11 +170,10 @@ fn load(cfg: &BackendConfig) -> anyhow::Result<(LoadedModel, LanguageEncoder, Mo
     loaded.model.freeze_unet(cfg.weights)?;
     if let Some(sampler) = cfg.sampler {
         loaded.model.cfg.diffusion.sampler = sampler;
-        loaded.config.model.diffusion.sampler = sampler;
     }
     let max_tokens = loaded.model.cfg.language.max_tokens;
     let encoder = LanguageEncoder::load(&cfg.language_encoder, max_tokens)?;
-    let want = &loaded.config.language_encoder;
+    let want = &loaded.provenance.language_encoder;
     if want.sha256 != encoder.sha256() {
         anyhow::bail!(
             "the checkpoint was trained with language encoder {} (sha256 {}), but {} holds sha256 {}",
@@ -212,7 +214,8 @@ fn load(cfg: &BackendConfig) -> anyhow::Result<(LoadedModel, LanguageEncoder, Mo
         .file_name()
         .map_or_else(|| "model".into(), |n| n.to_string_lossy().into_owned());
     let info = ModelInfo {
-        config: loaded.config.clone(),
+        model: loaded.model.cfg.clone(),
+        provenance: loaded.provenance.clone(),
         sha256: loaded.sha256.clone(),
         model_id,
         max_tokens,

@@ -1,23 +1,16 @@
 //! Requests in, validated against the served model's spec; responses out.
 //! Every check names the field it rejects.
 
+use super::Limits;
 use super::backend::{ModelInfo, PlanDone};
 use super::error::ServeError;
 use super::pb;
 use crate::policy::encoders::ObservationConfig;
+use crate::policy::packed::WeightPrecision;
 use crate::policy::{Observation, Sampler};
 
-/// Limits on what a request may hold.
-#[derive(Debug, Clone)]
-pub struct RequestLimits {
-    /// Longest instruction, in bytes.
-    pub max_instruction_bytes: usize,
-    /// Largest request, bytes.
-    pub max_message_bytes: usize,
-}
-
 /// Checks an instruction's text (its token count is checked when it is encoded).
-pub fn instruction(text: &str, limits: &RequestLimits, field: &str) -> Result<String, ServeError> {
+pub fn instruction(text: &str, limits: &Limits, field: &str) -> Result<String, ServeError> {
     let t = text.trim();
     if t.is_empty() {
         return Err(ServeError::invalid(field, "is empty"));
@@ -33,6 +26,68 @@ pub fn instruction(text: &str, limits: &RequestLimits, field: &str) -> Result<St
         ));
     }
     Ok(t.to_owned())
+}
+
+/// Checks a request's encoded size against `max_message_bytes` (the transport refuses only
+/// messages over 4× it, so the handler names the limit for the rest).
+pub fn message_size(size: usize, limits: &Limits) -> Result<(), ServeError> {
+    if size > limits.max_message_bytes {
+        return Err(ServeError::invalid(
+            "observation",
+            format!(
+                "the request is {size} bytes, at most {} are allowed",
+                limits.max_message_bytes
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// The served model's description, with the limits clients must respect.
+pub fn policy_info(info: &ModelInfo, limits: &Limits) -> pb::PolicyInfo {
+    let m = &info.model;
+    pb::PolicyInfo {
+        model_id: info.model_id.clone(),
+        checkpoint_sha256: info.sha256.clone(),
+        server_version: env!("CARGO_PKG_VERSION").into(),
+        observation: Some(pb::ObservationSpec {
+            kind: m.observation.kind().into(),
+            shape: m.observation.shape().iter().map(|&d| d as u32).collect(),
+            dtype: m.observation.dtype().into(),
+            encoder: match &m.observation {
+                ObservationConfig::Image(c) => c.encoder.name(),
+                ObservationConfig::State { .. } => String::new(),
+            },
+        }),
+        action: Some(pb::ActionSpec {
+            dim: m.action_dim as u32,
+            low: m.action_low.clone(),
+            high: m.action_high.clone(),
+        }),
+        horizon: m.horizon as u32,
+        replan_every: m.replan_every as u32,
+        num_skills: m.num_skills() as u32,
+        planner: m.planner.name().into(),
+        diffusion_steps: m.diffusion.schedule.timesteps as u32,
+        default_sampler: Some(sampler_to_pb(m.diffusion.sampler)),
+        guidance_weight: m.diffusion.guidance_weight as f32,
+        language_encoder: info.provenance.language_encoder.name.clone(),
+        training_instructions: info.provenance.instructions.clone(),
+        limits: Some(pb::Limits {
+            max_episodes: limits.max_episodes as u32,
+            episode_idle_ttl_ms: limits.episode_ttl.as_millis() as u64,
+            max_instruction_bytes: limits.max_instruction_bytes as u32,
+            max_instruction_tokens: info.max_tokens as u32,
+            max_batch_size: limits.max_batch_size as u32,
+            max_message_bytes: limits.max_message_bytes as u64,
+            max_in_flight: limits.max_in_flight as u32,
+        }),
+        weights: match info.weights {
+            WeightPrecision::F32 => "f32",
+            WeightPrecision::Bf16 => "bf16",
+        }
+        .into(),
+    }
 }
 
 /// The sampler override, if any; DDIM may take at most `max_steps` (the schedule's length).
@@ -72,7 +127,7 @@ pub fn observation(
     let kind = o
         .and_then(|o| o.kind.as_ref())
         .ok_or_else(|| ServeError::invalid("observation", "is missing"))?;
-    match (&info.config.model.observation, kind) {
+    match (&info.model.observation, kind) {
         (ObservationConfig::State { dim }, pb::observation::Kind::State(s)) => {
             if s.values.len() != *dim {
                 return Err(ServeError::invalid(
@@ -181,7 +236,7 @@ pub fn plan_response(
     seed: u64,
     total_ns: u64,
 ) -> pb::PlanResponse {
-    let cfg = &info.config.model;
+    let cfg = &info.model;
     let o = &done.output;
     pb::PlanResponse {
         episode_id: id.to_owned(),

@@ -1,16 +1,15 @@
 //! The `skilldiffuser.v1.Policy` service. Handlers are thin: admit, validate (`convert`),
 //! hand the step to the batcher, convert the reply back. Every failure is counted by code.
 
+use super::Limits;
 use super::backend::{Backend, ModelInfo, PlanJob, Readiness};
 use super::batcher::{Batcher, Queued};
-use super::convert::{self, RequestLimits};
+use super::convert;
 use super::episodes::EpisodeStore;
 use super::error::ServeError;
 use super::metrics::Metrics;
 use super::pb;
 use crate::policy::StepInput;
-use crate::policy::encoders::ObservationConfig;
-use crate::policy::packed::WeightPrecision;
 use std::pin::Pin;
 use std::sync::Arc;
 use std::time::Instant;
@@ -29,12 +28,10 @@ pub struct PolicyService {
     pub ready: Readiness,
     /// Live episodes.
     pub episodes: Arc<EpisodeStore>,
-    /// Admission control: one permit per request in flight (`info_limits.max_in_flight`).
+    /// Admission control: one permit per request in flight (`limits.max_in_flight`).
     pub permits: Arc<Semaphore>,
-    /// Request limits.
-    pub limits: RequestLimits,
-    /// Published in `GetPolicyInfo`.
-    pub info_limits: pb::Limits,
+    /// Request limits (enforced here, published in `GetPolicyInfo`).
+    pub limits: Limits,
     /// Metrics.
     pub metrics: Arc<Metrics>,
 }
@@ -51,7 +48,7 @@ impl PolicyService {
         self.permits
             .clone()
             .try_acquire_owned()
-            .map_err(|_| ServeError::Overloaded(self.info_limits.max_in_flight as usize))
+            .map_err(|_| ServeError::Overloaded(self.limits.max_in_flight))
     }
 
     /// Records the outcome of an RPC.
@@ -106,23 +103,14 @@ impl PolicyService {
     ) -> Result<pb::PlanResponse, ServeError> {
         let info = self.info()?;
         let _permit = self.admit()?;
-        let size = prost::Message::encoded_len(&req);
-        if size > self.limits.max_message_bytes {
-            return Err(ServeError::invalid(
-                "observation",
-                format!(
-                    "the request is {size} bytes, at most {} are allowed",
-                    self.limits.max_message_bytes
-                ),
-            ));
-        }
+        convert::message_size(prost::Message::encoded_len(&req), &self.limits)?;
         let id = episode_id(&req.episode_id)?;
         let observation = convert::observation(req.observation.as_ref(), &info)?;
         let sampler = convert::sampler(
             req.sampler.as_ref(),
-            info.config.model.diffusion.schedule.timesteps,
+            info.model.diffusion.schedule.timesteps,
         )?
-        .unwrap_or(info.config.model.diffusion.sampler);
+        .unwrap_or(info.model.diffusion.sampler);
         let co = self.episodes.checkout(&id)?;
         let new_instruction =
             if req.instruction.is_empty() || req.instruction.trim() == co.instruction {
@@ -160,31 +148,7 @@ impl PolicyService {
         let done = rx
             .await
             .map_err(|_| ServeError::Internal("the model dropped the step".into()))??;
-        let m = &self.metrics;
-        m.batch_size
-            .with_label_values(&[if done.output.replanned {
-                "replan"
-            } else {
-                "step"
-            }])
-            .observe(done.batch_size as f64);
-        m.stage_seconds
-            .with_label_values(&["queue"])
-            .observe(done.queue_ns as f64 * 1e-9);
-        m.stage_seconds
-            .with_label_values(&["encode"])
-            .observe(done.stages.encode_ns as f64 * 1e-9);
-        if done.output.replanned {
-            m.stage_seconds
-                .with_label_values(&["skill"])
-                .observe(done.stages.skill_ns as f64 * 1e-9);
-            m.stage_seconds
-                .with_label_values(&["denoise"])
-                .observe(done.stages.denoise_ns as f64 * 1e-9);
-        }
-        m.stage_seconds
-            .with_label_values(&["inverse"])
-            .observe(done.stages.inverse_ns as f64 * 1e-9);
+        self.metrics.record_step(&done);
         let seed = done.output.episode.seed;
         let resp =
             convert::plan_response(&id, &done, &info, seed, started.elapsed().as_nanos() as u64);
@@ -225,51 +189,9 @@ impl pb::policy_server::Policy for PolicyService {
         _: Request<pb::GetPolicyInfoRequest>,
     ) -> Result<Response<pb::PolicyInfo>, Status> {
         let start = Instant::now();
-        let r = self.info().map(|info| {
-            let m = &info.config.model;
-            pb::PolicyInfo {
-                model_id: info.model_id.clone(),
-                checkpoint_sha256: info.sha256.clone(),
-                server_version: env!("CARGO_PKG_VERSION").into(),
-                observation: Some(pb::ObservationSpec {
-                    kind: m.observation.kind().into(),
-                    shape: m.observation.shape().iter().map(|&d| d as u32).collect(),
-                    dtype: if m.observation.kind() == "state" {
-                        "float32"
-                    } else {
-                        "uint8"
-                    }
-                    .into(),
-                    encoder: match &m.observation {
-                        ObservationConfig::Image(c) => c.encoder.name(),
-                        ObservationConfig::State { .. } => String::new(),
-                    },
-                }),
-                action: Some(pb::ActionSpec {
-                    dim: m.action_dim as u32,
-                    low: m.action_low.clone(),
-                    high: m.action_high.clone(),
-                }),
-                horizon: m.horizon as u32,
-                replan_every: m.replan_every as u32,
-                num_skills: m.num_skills() as u32,
-                planner: m.planner.name().into(),
-                diffusion_steps: m.diffusion.schedule.timesteps as u32,
-                default_sampler: Some(convert::sampler_to_pb(m.diffusion.sampler)),
-                guidance_weight: m.diffusion.guidance_weight as f32,
-                language_encoder: info.config.language_encoder.name.clone(),
-                training_instructions: info.config.instructions.clone(),
-                limits: Some(pb::Limits {
-                    max_instruction_tokens: info.max_tokens as u32,
-                    ..self.info_limits
-                }),
-                weights: match info.weights {
-                    WeightPrecision::F32 => "f32",
-                    WeightPrecision::Bf16 => "bf16",
-                }
-                .into(),
-            }
-        });
+        let r = self
+            .info()
+            .map(|info| convert::policy_info(&info, &self.limits));
         self.finish("GetPolicyInfo", start, r)
     }
 

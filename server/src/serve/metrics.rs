@@ -88,6 +88,32 @@ impl Metrics {
         })
     }
 
+    /// Records one finished planner step: its batch size and the time of each stage it ran.
+    pub fn record_step(&self, done: &super::backend::PlanDone) {
+        let kind = if done.output.replanned {
+            "replan"
+        } else {
+            "step"
+        };
+        self.batch_size
+            .with_label_values(&[kind])
+            .observe(done.batch_size as f64);
+        let mut stages = vec![
+            ("queue", done.queue_ns),
+            ("encode", done.stages.encode_ns),
+            ("inverse", done.stages.inverse_ns),
+        ];
+        if done.output.replanned {
+            stages.push(("skill", done.stages.skill_ns));
+            stages.push(("denoise", done.stages.denoise_ns));
+        }
+        for (stage, ns) in stages {
+            self.stage_seconds
+                .with_label_values(&[stage])
+                .observe(ns as f64 * 1e-9);
+        }
+    }
+
     /// The text exposition format.
     pub fn render(&self) -> String {
         let mut buf = Vec::new();

@@ -23,56 +23,102 @@ use std::sync::Arc;
 use std::time::Duration;
 use tokio::net::TcpListener;
 
-/// Everything `serve` needs.
-#[derive(Debug, Clone)]
-pub struct ServeConfig {
-    /// Checkpoint directory.
-    pub checkpoint: PathBuf,
-    /// Language encoder directory.
-    pub language_encoder: PathBuf,
-    /// Most live episodes.
+/// Limits on what clients may ask, enforced by the handlers and reported in
+/// `PolicyInfo.limits`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct Limits {
+    /// Most live episodes; StartEpisode beyond it gets RESOURCE_EXHAUSTED.
+    #[arg(long, env = "SKILLDIFFUSER_MAX_EPISODES", default_value_t = 1024)]
     pub max_episodes: usize,
-    /// Idle time after which an episode is evicted.
+    /// Seconds an idle episode lives before it is evicted.
+    #[arg(long = "episode-ttl-secs", env = "SKILLDIFFUSER_EPISODE_TTL_SECS",
+          default_value = "600", value_parser = parse_secs, value_name = "SECS")]
     pub episode_ttl: Duration,
-    /// Most episodes per planner batch.
+    /// Most episodes computed together in one planner call.
+    #[arg(long, env = "SKILLDIFFUSER_MAX_BATCH_SIZE", default_value_t = 64)]
     pub max_batch_size: usize,
-    /// Longest wait for a batch to fill.
-    pub max_batch_wait: Duration,
-    /// Most requests in flight.
+    /// Most requests in flight; beyond it, RESOURCE_EXHAUSTED.
+    #[arg(long, env = "SKILLDIFFUSER_MAX_IN_FLIGHT", default_value_t = 1024)]
     pub max_in_flight: usize,
-    /// Longest instruction, bytes.
+    /// Longest instruction, in bytes.
+    #[arg(
+        long,
+        env = "SKILLDIFFUSER_MAX_INSTRUCTION_BYTES",
+        default_value_t = 1024
+    )]
     pub max_instruction_bytes: usize,
-    /// Largest request message, bytes.
+    /// Largest gRPC message, in bytes.
+    #[arg(long, env = "SKILLDIFFUSER_MAX_MESSAGE_BYTES", default_value_t = 8 << 20)]
     pub max_message_bytes: usize,
-    /// Warm-up plans before reporting SERVING.
+}
+
+/// Everything `serve` needs; its fields are `skilldiffuser serve`'s flags (one owner for their
+/// names, defaults and environment variables).
+#[derive(Debug, Clone, clap::Args)]
+pub struct ServeConfig {
+    /// Checkpoint directory (config.json + model.safetensors).
+    #[arg(
+        long,
+        env = "SKILLDIFFUSER_CHECKPOINT",
+        default_value = "models/mt10-state"
+    )]
+    pub checkpoint: PathBuf,
+    /// Language encoder directory (where scripts/setup-encoder.sh installs it unless told).
+    #[arg(long, env = "SKILLDIFFUSER_LANGUAGE_ENCODER",
+          default_value_os_t = crate::policy::language::default_dir())]
+    pub language_encoder: PathBuf,
+    /// Request limits.
+    #[command(flatten)]
+    pub limits: Limits,
+    /// Extra wait, in milliseconds, for concurrent steps to join a batch. 0: a batch is
+    /// whatever queued while the model computed the previous one (no added latency when idle).
+    #[arg(long = "max-batch-wait-ms", env = "SKILLDIFFUSER_MAX_BATCH_WAIT_MS",
+          default_value = "0", value_parser = parse_millis, value_name = "MS")]
+    pub max_batch_wait: Duration,
+    /// Warm-up plans before health reports SERVING.
+    #[arg(long, env = "SKILLDIFFUSER_WARMUP_RUNS", default_value_t = 1)]
     pub warmup_runs: usize,
-    /// Precision of the planning U-Net's packed weights.
+    /// Precision of the planning U-Net's weights (bf16 halves the bytes streamed per denoising
+    /// step; see docs/speed.md for its cost in plan error and success).
+    #[arg(long, env = "SKILLDIFFUSER_WEIGHTS", value_enum, default_value_t = WeightPrecision::F32)]
     pub weights: WeightPrecision,
-    /// Default sampler instead of the checkpoint's.
+    /// Default sampler instead of the checkpoint's: `ddpm` or `ddim:K` (requests may still
+    /// choose their own).
+    #[arg(long, env = "SKILLDIFFUSER_SAMPLER")]
     pub sampler: Option<crate::policy::Sampler>,
-    /// After a shutdown signal, how long in-flight requests and open streams may take.
+    /// Seconds in-flight requests and open streams get after SIGTERM/ctrl-c.
+    #[arg(long = "shutdown-grace-secs", env = "SKILLDIFFUSER_SHUTDOWN_GRACE_SECS",
+          default_value = "10", value_parser = parse_secs, value_name = "SECS")]
     pub shutdown_grace: Duration,
 }
 
 impl ServeConfig {
-    /// Defaults for everything but where the model is.
+    /// `skilldiffuser serve`'s defaults (its environment variables included) for `checkpoint`.
     pub fn new(checkpoint: PathBuf, language_encoder: PathBuf) -> Self {
-        Self {
-            checkpoint,
-            language_encoder,
-            max_episodes: 1024,
-            episode_ttl: Duration::from_secs(600),
-            max_batch_size: 64,
-            max_batch_wait: Duration::ZERO,
-            max_in_flight: 1024,
-            max_instruction_bytes: 1024,
-            max_message_bytes: 8 << 20,
-            warmup_runs: 1,
-            weights: WeightPrecision::F32,
-            sampler: None,
-            shutdown_grace: Duration::from_secs(10),
+        #[derive(clap::Parser)]
+        struct Flags {
+            #[command(flatten)]
+            cfg: ServeConfig,
         }
+        let mut cfg = <Flags as clap::Parser>::try_parse_from(["serve"])
+            .unwrap_or_else(|e| {
+                panic!("serve defaults (check the SKILLDIFFUSER_* environment): {e}")
+            })
+            .cfg;
+        (cfg.checkpoint, cfg.language_encoder) = (checkpoint, language_encoder);
+        cfg
     }
+}
+
+fn parse_secs(s: &str) -> Result<Duration, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v >= 0.0 => Ok(Duration::from_secs_f64(v)),
+        _ => Err(format!("`{s}` is not a number of seconds ≥ 0")),
+    }
+}
+
+fn parse_millis(s: &str) -> Result<Duration, String> {
+    parse_secs(s).map(|d| d / 1000)
 }
 
 /// Serves until `shutdown` resolves. Fails if the model cannot be loaded.
@@ -91,16 +137,18 @@ pub async fn serve(
         .set_service_status("", tonic_health::ServingStatus::NotServing)
         .await;
 
-    let (backend, mut ready) = Backend::spawn(BackendConfig {
+    let (backend, ready) = Backend::spawn(BackendConfig {
         checkpoint: cfg.checkpoint.clone(),
         language_encoder: cfg.language_encoder.clone(),
         warmup_runs: cfg.warmup_runs,
         weights: cfg.weights,
         sampler: cfg.sampler,
     });
-    let batcher = batcher::Batcher::spawn(backend.clone(), cfg.max_batch_size, cfg.max_batch_wait);
+    let limits = &cfg.limits;
+    let batcher =
+        batcher::Batcher::spawn(backend.clone(), limits.max_batch_size, cfg.max_batch_wait);
     let evicted = metrics.evicted_episodes.clone();
-    let episodes = episodes::EpisodeStore::new(cfg.max_episodes, cfg.episode_ttl, move |n| {
+    let episodes = episodes::EpisodeStore::new(limits.max_episodes, limits.episode_ttl, move |n| {
         evicted.inc_by(n as u64)
     });
     let service = grpc::PolicyService {
@@ -108,36 +156,12 @@ pub async fn serve(
         batcher,
         ready: ready.clone(),
         episodes: episodes.clone(),
-        permits: Arc::new(tokio::sync::Semaphore::new(cfg.max_in_flight)),
-        limits: convert::RequestLimits {
-            max_instruction_bytes: cfg.max_instruction_bytes,
-            max_message_bytes: cfg.max_message_bytes,
-        },
-        info_limits: pb::Limits {
-            max_episodes: cfg.max_episodes as u32,
-            episode_idle_ttl_ms: cfg.episode_ttl.as_millis() as u64,
-            max_instruction_bytes: cfg.max_instruction_bytes as u32,
-            max_instruction_tokens: 0,
-            max_batch_size: cfg.max_batch_size as u32,
-            max_message_bytes: cfg.max_message_bytes as u64,
-            max_in_flight: cfg.max_in_flight as u32,
-        },
+        permits: Arc::new(tokio::sync::Semaphore::new(limits.max_in_flight)),
+        limits: limits.clone(),
         metrics: metrics.clone(),
     };
 
-    // Evict idle episodes in the background (a step on an expired episode also evicts it).
-    let sweeper = tokio::spawn({
-        let episodes = episodes.clone();
-        let period =
-            (cfg.episode_ttl / 4).clamp(Duration::from_millis(10), Duration::from_secs(30));
-        async move {
-            let mut tick = tokio::time::interval(period);
-            loop {
-                tick.tick().await;
-                episodes.sweep();
-            }
-        }
-    });
+    let sweeper = spawn_sweeper(episodes.clone(), limits.episode_ttl);
 
     // Shutdown fans out to the gRPC server, the metrics server, and a failed model load.
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
@@ -157,66 +181,11 @@ pub async fn serve(
     let metrics_task =
         metrics_listener.map(|l| tokio::spawn(metrics::serve(l, metrics.clone(), stop())));
 
-    // Health follows the model thread.
-    let load = tokio::spawn({
-        let stop_tx = stop_tx.clone();
-        async move {
-            let r = ready
-                .wait_for(Option::is_some)
-                .await
-                .map(|r| r.clone())
-                .ok()
-                .flatten();
-            match r {
-                Some(Ok(info)) => {
-                    tracing::info!(model = %info.model_id, sha256 = %info.sha256, "model loaded and warmed up; serving");
-                    reporter
-                        .set_serving::<pb::policy_server::PolicyServer<grpc::PolicyService>>()
-                        .await;
-                    reporter
-                        .set_service_status("", tonic_health::ServingStatus::Serving)
-                        .await;
-                    Ok(())
-                }
-                Some(Err(e)) => {
-                    let _ = stop_tx.send(true);
-                    Err(anyhow::anyhow!("could not load the model: {e}"))
-                }
-                None => Err(anyhow::anyhow!("the model thread exited")),
-            }
-        }
-    });
+    let load = spawn_health(ready, reporter, stop_tx.clone());
 
-    // Reflection in both versions: grpcurl speaks v1, Python's grpcio-reflection client v1alpha.
-    let reflection = || {
-        tonic_reflection::server::Builder::configure()
-            .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
-            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-    };
-    let (reflection_v1, reflection_v1alpha) =
-        (reflection().build_v1()?, reflection().build_v1alpha()?);
-    // The transport refuses messages over 4× the limit before decoding them (OUT_OF_RANGE);
-    // between 1× and 4× the handler answers INVALID_ARGUMENT naming the limit.
-    let policy = pb::policy_server::PolicyServer::new(service)
-        .max_decoding_message_size(cfg.max_message_bytes.saturating_mul(4))
-        .max_encoding_message_size(cfg.max_message_bytes.saturating_mul(4));
     tracing::info!(addr = %listener.local_addr()?, "listening");
-    // Without TCP_NODELAY, Nagle + delayed ACKs add ~40 ms to every unary round trip.
-    let incoming = tokio_stream::StreamExt::map(
-        tokio_stream::wrappers::TcpListenerStream::new(listener),
-        |s| {
-            s.and_then(|s| {
-                s.set_nodelay(true)?;
-                Ok(s)
-            })
-        },
-    );
-    let server = tonic::transport::Server::builder()
-        .add_service(health)
-        .add_service(reflection_v1)
-        .add_service(reflection_v1alpha)
-        .add_service(policy)
-        .serve_with_incoming_shutdown(incoming, stop());
+    let server =
+        router(health, service, limits)?.serve_with_incoming_shutdown(incoming(listener), stop());
     // Graceful shutdown waits for every open stream; a client that keeps a stream open (a
     // health watch, an idle PlanStream) gets `shutdown_grace`, then is cut off.
     let grace = cfg.shutdown_grace;
@@ -239,4 +208,93 @@ pub async fn serve(
     }
     tracing::info!("shut down");
     Ok(())
+}
+
+/// Evicts idle episodes in the background (a step on an expired episode also evicts it).
+fn spawn_sweeper(
+    episodes: Arc<episodes::EpisodeStore>,
+    ttl: Duration,
+) -> tokio::task::JoinHandle<()> {
+    let period = (ttl / 4).clamp(Duration::from_millis(10), Duration::from_secs(30));
+    tokio::spawn(async move {
+        let mut tick = tokio::time::interval(period);
+        loop {
+            tick.tick().await;
+            episodes.sweep();
+        }
+    })
+}
+
+/// Health follows the model thread: SERVING once it has loaded and warmed up; a failed load
+/// stops the server.
+fn spawn_health(
+    mut ready: backend::Readiness,
+    reporter: tonic_health::server::HealthReporter,
+    stop_tx: tokio::sync::watch::Sender<bool>,
+) -> tokio::task::JoinHandle<anyhow::Result<()>> {
+    tokio::spawn(async move {
+        let r = ready
+            .wait_for(Option::is_some)
+            .await
+            .map(|r| r.clone())
+            .ok()
+            .flatten();
+        match r {
+            Some(Ok(info)) => {
+                tracing::info!(model = %info.model_id, sha256 = %info.sha256, "model loaded and warmed up; serving");
+                reporter
+                    .set_serving::<pb::policy_server::PolicyServer<grpc::PolicyService>>()
+                    .await;
+                reporter
+                    .set_service_status("", tonic_health::ServingStatus::Serving)
+                    .await;
+                Ok(())
+            }
+            Some(Err(e)) => {
+                let _ = stop_tx.send(true);
+                Err(anyhow::anyhow!("could not load the model: {e}"))
+            }
+            None => Err(anyhow::anyhow!("the model thread exited")),
+        }
+    })
+}
+
+/// Health, reflection and the policy service on one router.
+fn router<H: tonic_health::pb::health_server::Health>(
+    health: tonic_health::pb::health_server::HealthServer<H>,
+    service: grpc::PolicyService,
+    limits: &Limits,
+) -> anyhow::Result<tonic::transport::server::Router> {
+    // Reflection in both versions: grpcurl speaks v1, Python's grpcio-reflection client v1alpha.
+    let reflection = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    // The transport refuses messages over 4× the limit before decoding them (OUT_OF_RANGE);
+    // between 1× and 4× the handler answers INVALID_ARGUMENT naming the limit.
+    let policy = pb::policy_server::PolicyServer::new(service)
+        .max_decoding_message_size(limits.max_message_bytes.saturating_mul(4))
+        .max_encoding_message_size(limits.max_message_bytes.saturating_mul(4));
+    Ok(tonic::transport::Server::builder()
+        .add_service(health)
+        .add_service(reflection().build_v1()?)
+        .add_service(reflection().build_v1alpha()?)
+        .add_service(policy))
+}
+
+/// The listener's connections, with TCP_NODELAY: without it, Nagle + delayed ACKs add ~40 ms
+/// to every unary round trip.
+fn incoming(
+    listener: TcpListener,
+) -> impl tokio_stream::Stream<Item = std::io::Result<tokio::net::TcpStream>> {
+    tokio_stream::StreamExt::map(
+        tokio_stream::wrappers::TcpListenerStream::new(listener),
+        |s| {
+            s.and_then(|s| {
+                s.set_nodelay(true)?;
+                Ok(s)
+            })
+        },
+    )
 }

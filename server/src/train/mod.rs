@@ -11,4 +11,4 @@ mod snapshot;
 pub mod trainer;
 
 pub use config::{TrainConfig, TrainFile};
-pub use trainer::{TrainJob, TrainSummary, train};
+pub use trainer::{TrainJob, TrainSummary, model_config, train};

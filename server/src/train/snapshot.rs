@@ -4,7 +4,7 @@
 use super::adamw::AdamW;
 use super::config::TrainConfig;
 use crate::policy::ModelConfig;
-use crate::policy::checkpoint::{self, CheckpointConfig, EncoderIdentity};
+use crate::policy::checkpoint::{self, CheckpointConfig, EncoderIdentity, Provenance};
 use crate::policy::language::{ENCODER_NAME, LanguageEncoder};
 use crate::policy::params::ParamStore;
 use crate::policy::rng::Rng;
@@ -44,18 +44,20 @@ pub(crate) fn save_all(
     let cfg = CheckpointConfig {
         format_version: checkpoint::FORMAT_VERSION,
         model: m.model.clone(),
-        training: serde_json::to_value(m.training)?,
-        data: m.spec.clone(),
-        dataset_fingerprint: m.fingerprint.to_owned(),
-        code_revision: option_env!("SKILLDIFFUSER_GIT_REV")
-            .unwrap_or("unknown")
-            .to_owned(),
-        language_encoder: EncoderIdentity {
-            name: ENCODER_NAME.into(),
-            sha256: m.encoder.sha256().to_owned(),
+        provenance: Provenance {
+            training: serde_json::to_value(m.training)?,
+            data: m.spec.clone(),
+            dataset_fingerprint: m.fingerprint.to_owned(),
+            code_revision: option_env!("SKILLDIFFUSER_GIT_REV")
+                .unwrap_or("unknown")
+                .to_owned(),
+            language_encoder: EncoderIdentity {
+                name: ENCODER_NAME.into(),
+                sha256: m.encoder.sha256().to_owned(),
+            },
+            steps: step,
+            instructions: m.instructions.to_vec(),
         },
-        steps: step,
-        instructions: m.instructions.to_vec(),
     };
     checkpoint::save(out, &cfg, store)?;
     let tdir = training_dir(out);

@@ -131,7 +131,7 @@ fn configs(
         check_against_data(&ck.model, spec)?;
         (
             ck.model,
-            serde_json::from_value::<TrainConfig>(ck.training)
+            serde_json::from_value::<TrainConfig>(ck.provenance.training)
                 .context("checkpoint training config")?,
         )
     } else {
@@ -148,7 +148,28 @@ fn configs(
             model_cfg.language.hidden_size
         );
     }
+    if encoder.max_tokens() != model_cfg.language.max_tokens {
+        bail!(
+            "language encoder truncates at {} tokens, model.language.max_tokens is {} \
+             (load the encoder with the model's limit: train::model_config)",
+            encoder.max_tokens(),
+            model_cfg.language.max_tokens
+        );
+    }
     Ok((model_cfg, tcfg))
+}
+
+/// The model config a job will train (the checkpoint's on `--resume`, else the config file's
+/// shaped by the dataset), e.g. to load the language encoder with its `max_tokens`.
+pub fn model_config(job: &TrainJob) -> anyhow::Result<ModelConfig> {
+    let spec = Dataset::open(&job.data)?.manifest.spec();
+    Ok(if job.resume {
+        checkpoint::read_config(&job.out)
+            .context("--resume needs a checkpoint in --out")?
+            .model
+    } else {
+        TrainFile::load(job.config.as_deref(), &spec)?.model
+    })
 }
 
 /// The chosen episodes as normalised latents and actions, with their instruction table; stores

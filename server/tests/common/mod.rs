@@ -61,8 +61,11 @@ pub fn encoder() -> Arc<LanguageEncoder> {
     static ENC: OnceLock<Arc<LanguageEncoder>> = OnceLock::new();
     ENC.get_or_init(|| {
         Arc::new(
-            LanguageEncoder::load(&default_dir(), 64)
-                .expect("run `bash scripts/setup-encoder.sh` first"),
+            LanguageEncoder::load(
+                &default_dir(),
+                skilldiffuser::policy::config::LanguageConfig::default().max_tokens,
+            )
+            .expect("run `bash scripts/setup-encoder.sh` first"),
         )
     })
     .clone()

@@ -125,6 +125,14 @@ impl ObservationConfig {
             Self::Image(_) => "image",
         }
     }
+
+    /// Element type of an observation as it arrives: float32 states, uint8 RGB images.
+    pub fn dtype(&self) -> &'static str {
+        match self {
+            Self::State { .. } => "float32",
+            Self::Image(_) => "uint8",
+        }
+    }
 }
 
 /// A batch of raw observations.
