@@ -143,26 +143,6 @@ impl Backend {
         rx.await
             .map_err(|_| ServeError::Internal("the model thread stopped".into()))?
     }
-
-    /// Hands one batch (all with the same sampler) to the model thread.
-    /// Hands one batch (all with the same sampler) to the model thread; the receiver resolves
-    /// when the model has finished it.
-    pub async fn plan(
-        &self,
-        sampler: Sampler,
-        jobs: Vec<PlanJob>,
-    ) -> Result<oneshot::Receiver<()>, ServeError> {
-        let (done, finished) = oneshot::channel();
-        self.tx
-            .send(Command::Plan {
-                sampler,
-                jobs,
-                done,
-            })
-            .await
-            .map_err(|_| ServeError::Internal("the model thread stopped".into()))?;
-        Ok(finished)
-    }
 }
 
 fn load(cfg: &BackendConfig) -> anyhow::Result<(LoadedModel, LanguageEncoder, ModelInfo)> {
@@ -265,5 +245,36 @@ fn run_batch(loaded: &LoadedModel, sampler: Sampler, jobs: Vec<PlanJob>) {
                 let _ = reply.send(Err(ServeError::Internal(format!("planner failed: {e}"))));
             }
         }
+    }
+}
+
+/// What the batcher hands batches to: the model thread in the server, a fake in the batcher's
+/// tests.
+pub trait Planner: Clone + Send + Sync + 'static {
+    /// Hands one batch (all with the same sampler) over; the receiver resolves when the batch
+    /// is done (each job's result goes to its own `reply`).
+    fn plan(
+        &self,
+        sampler: Sampler,
+        jobs: Vec<PlanJob>,
+    ) -> impl Future<Output = Result<oneshot::Receiver<()>, ServeError>> + Send;
+}
+
+impl Planner for Backend {
+    async fn plan(
+        &self,
+        sampler: Sampler,
+        jobs: Vec<PlanJob>,
+    ) -> Result<oneshot::Receiver<()>, ServeError> {
+        let (done, finished) = oneshot::channel();
+        self.tx
+            .send(Command::Plan {
+                sampler,
+                jobs,
+                done,
+            })
+            .await
+            .map_err(|_| ServeError::Internal("the model thread stopped".into()))?;
+        Ok(finished)
     }
 }

@@ -7,7 +7,7 @@
 //! over only when the previous one is done, so under load it holds everything that queued
 //! meanwhile. Steps that override the sampler are batched only with steps of the same sampler.
 
-use super::backend::{Backend, PlanJob};
+use super::backend::{PlanJob, Planner};
 use crate::policy::Sampler;
 use std::collections::VecDeque;
 use std::time::Duration;
@@ -28,10 +28,10 @@ pub struct Batcher {
 }
 
 impl Batcher {
-    /// Starts the batching task.
-    pub fn spawn(backend: Backend, max_batch: usize, max_wait: Duration) -> Self {
+    /// Starts the batching task in front of `planner`.
+    pub fn spawn(planner: impl Planner, max_batch: usize, max_wait: Duration) -> Self {
         let (tx, rx) = mpsc::unbounded_channel();
-        tokio::spawn(run(rx, backend, max_batch.max(1), max_wait));
+        tokio::spawn(run(rx, planner, max_batch.max(1), max_wait));
         Self { tx }
     }
 
@@ -45,7 +45,7 @@ impl Batcher {
 
 async fn run(
     mut rx: mpsc::UnboundedReceiver<Queued>,
-    backend: Backend,
+    planner: impl Planner,
     max_batch: usize,
     max_wait: Duration,
 ) {
@@ -97,9 +97,12 @@ async fn run(
             }
         }
         pending = rest;
-        match backend.plan(sampler, batch).await {
+        match planner.plan(sampler, batch).await {
             Ok(done) => in_flight = Some(done),
             Err(_) => return,
         }
     }
 }
+
+#[cfg(test)]
+mod tests;
