@@ -181,19 +181,9 @@ pub fn run(args: &BenchServeArgs) -> anyhow::Result<()> {
         }));
         let ch = Channel::from_shared(addr.clone())?.connect().await?;
         let mut c = PolicyClient::new(ch);
-        let info = loop {
-            match c.get_policy_info(pb::GetPolicyInfoRequest {}).await {
-                Ok(i) => break i.into_inner(),
-                // Still loading, unless the server has stopped (a load error ends it).
-                Err(s) if s.code() == tonic::Code::Unavailable && !server.is_finished() => {
-                    tokio::time::sleep(Duration::from_millis(50)).await
-                }
-                Err(_) if server.is_finished() => {
-                    server.await??;
-                    anyhow::bail!("the server stopped before serving")
-                }
-                Err(s) => anyhow::bail!("{s}"),
-            }
+        let Some(info) = wait_for_info(&mut c, &server).await? else {
+            server.await??;
+            anyhow::bail!("the server stopped before serving")
         };
         let dim = info
             .observation
@@ -246,4 +236,22 @@ pub fn run(args: &BenchServeArgs) -> anyhow::Result<()> {
         server.await??;
         Ok(())
     })
+}
+
+/// The served model's info once it has loaded, or `None` if the server stopped instead.
+async fn wait_for_info(
+    c: &mut PolicyClient<Channel>,
+    server: &tokio::task::JoinHandle<anyhow::Result<()>>,
+) -> anyhow::Result<Option<pb::PolicyInfo>> {
+    loop {
+        match c.get_policy_info(pb::GetPolicyInfoRequest {}).await {
+            Ok(i) => return Ok(Some(i.into_inner())),
+            // Still loading, unless the server has stopped (a load error ends it).
+            Err(s) if s.code() == tonic::Code::Unavailable && !server.is_finished() => {
+                tokio::time::sleep(Duration::from_millis(50)).await
+            }
+            Err(_) if server.is_finished() => return Ok(None),
+            Err(s) => anyhow::bail!("{s}"),
+        }
+    }
 }

@@ -7,6 +7,8 @@
 //! - [`bench`]: the replan timings behind `skilldiffuser bench`.
 //! - [`probe`]: the instruction-sensitivity probe behind `skilldiffuser probe-skills`.
 
+#![warn(clippy::undocumented_unsafe_blocks, clippy::missing_safety_doc)]
+
 pub mod bench;
 pub mod bench_serve;
 pub mod policy;

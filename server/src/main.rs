@@ -1,4 +1,5 @@
 //! The `skilldiffuser` command: `serve`, `train`, `bench`.
+#![warn(clippy::undocumented_unsafe_blocks)]
 
 use clap::{Parser, Subcommand};
 use skilldiffuser::bench::BenchArgs;

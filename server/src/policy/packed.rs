@@ -199,10 +199,17 @@ struct Tile<'a> {
 
 impl Tile<'_> {
     fn run<W: Weight>(mut self, w: &[W], avx512: bool) {
+        // What the kernel reads and writes, checked here (once per tile, not per element):
+        // `matmul` asserted that every row of A holds K values; these bound C and W.
+        assert!(
+            self.rows.len() <= MR && self.c.len() >= (self.rows.len() - 1) * self.ldc + NR,
+            "tile out of C"
+        );
+        assert!(w.len() >= self.kc * NR, "panel shorter than the K block");
         #[cfg(target_arch = "x86_64")]
         if avx512 {
-            // SAFETY: the CPU has AVX-512F (checked at run time); `matmul` checked every row of
-            // A and the tile's extent of C, and `w` holds `kc × NR` elements.
+            // SAFETY: the CPU has AVX-512F (checked at run time by the caller); `tile`'s
+            // contract (A rows, C extent, W length) is asserted above and in `matmul`.
             unsafe {
                 match self.rows.len() {
                     12 => avx512::tile::<12, W>(&mut self, w),
@@ -253,8 +260,12 @@ mod avx512 {
     const PREFETCH: usize = 32;
 
     /// Loads 16 weights as f32 (bf16 widens by a 16-bit shift, which is exact).
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F, and `p` points at 16 readable `W`s (unaligned is fine).
     #[target_feature(enable = "avx512f")]
     unsafe fn load16<W: Weight>(p: *const W) -> __m512 {
+        // SAFETY: the caller guarantees 16 readable elements at `p`; the loads are unaligned.
         unsafe {
             if W::BF16 {
                 let h = _mm256_loadu_si256(p as *const __m256i);
@@ -266,8 +277,15 @@ mod avx512 {
     }
 
     /// `R` rows × 32 columns in 2·R registers.
+    ///
+    /// # Safety
+    /// The CPU has AVX-512F; `t.rows.len() == R`; every `t.rows[r] + t.kb + t.kc ≤ t.a.len()`;
+    /// `t.c` holds `(R − 1)·t.ldc + NR` elements (and `t.bias`, if any, `NR`); `w` holds
+    /// `t.kc · NR` weights. `Tile::run` and `PackedMatrix::matmul` assert all of these.
     #[target_feature(enable = "avx512f")]
     pub(super) unsafe fn tile<const R: usize, W: Weight>(t: &mut Tile<'_>, w: &[W]) {
+        // SAFETY: every pointer below stays inside A, C, the bias or W by the contract above;
+        // the prefetches use `wrapping_add` and never dereference.
         unsafe {
             let c = t.c.as_mut_ptr();
             let mut acc = [[_mm512_setzero_ps(); 2]; R];

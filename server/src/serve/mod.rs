@@ -137,30 +137,9 @@ pub async fn serve(
         .set_service_status("", tonic_health::ServingStatus::NotServing)
         .await;
 
-    let (backend, ready) = Backend::spawn(BackendConfig {
-        checkpoint: cfg.checkpoint.clone(),
-        language_encoder: cfg.language_encoder.clone(),
-        warmup_runs: cfg.warmup_runs,
-        weights: cfg.weights,
-        sampler: cfg.sampler,
-    });
+    let (service, ready) = policy_service(&cfg, metrics.clone());
     let limits = &cfg.limits;
-    let batcher =
-        batcher::Batcher::spawn(backend.clone(), limits.max_batch_size, cfg.max_batch_wait);
-    let evicted = metrics.evicted_episodes.clone();
-    let episodes = episodes::EpisodeStore::new(limits.max_episodes, limits.episode_ttl, move |n| {
-        evicted.inc_by(n as u64)
-    });
-    let service = grpc::PolicyService {
-        backend,
-        batcher,
-        ready: ready.clone(),
-        episodes: episodes.clone(),
-        permits: Arc::new(tokio::sync::Semaphore::new(limits.max_in_flight)),
-        limits: limits.clone(),
-        metrics: metrics.clone(),
-    };
-
+    let episodes = service.episodes.clone();
     let sweeper = spawn_sweeper(episodes.clone(), limits.episode_ttl);
 
     // Shutdown fans out to the gRPC server, the metrics server, and a failed model load.
@@ -208,6 +187,38 @@ pub async fn serve(
     }
     tracing::info!("shut down");
     Ok(())
+}
+
+/// The model thread, the batcher in front of it and the episode store, behind the handlers;
+/// with the model's readiness.
+fn policy_service(
+    cfg: &ServeConfig,
+    metrics: Arc<metrics::Metrics>,
+) -> (grpc::PolicyService, backend::Readiness) {
+    let (backend, ready) = Backend::spawn(BackendConfig {
+        checkpoint: cfg.checkpoint.clone(),
+        language_encoder: cfg.language_encoder.clone(),
+        warmup_runs: cfg.warmup_runs,
+        weights: cfg.weights,
+        sampler: cfg.sampler,
+    });
+    let limits = &cfg.limits;
+    let batcher =
+        batcher::Batcher::spawn(backend.clone(), limits.max_batch_size, cfg.max_batch_wait);
+    let evicted = metrics.evicted_episodes.clone();
+    let episodes = episodes::EpisodeStore::new(limits.max_episodes, limits.episode_ttl, move |n| {
+        evicted.inc_by(n as u64)
+    });
+    let service = grpc::PolicyService {
+        backend,
+        batcher,
+        ready: ready.clone(),
+        episodes,
+        permits: Arc::new(tokio::sync::Semaphore::new(limits.max_in_flight)),
+        limits: limits.clone(),
+        metrics,
+    };
+    (service, ready)
 }
 
 /// Evicts idle episodes in the background (a step on an expired episode also evicts it).

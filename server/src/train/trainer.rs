@@ -348,20 +348,7 @@ fn train_step(
         rng,
     )?;
     let (unet, inverse_dynamics, condition) = match &model.policy {
-        Policy::Flat(mlp) => {
-            // Flat BC: regress the (normalised) action from language + the current latent.
-            let pred = mlp.forward(&batch.skill)?;
-            let loss = (pred - &batch.window_actions)?.sqr()?.mean_all()?;
-            let l = loss.to_scalar::<f32>()? as f64;
-            if !l.is_finite() {
-                bail!("training diverged: action loss {l} (lower training.lr?)");
-            }
-            main_opt.step(&loss.backward()?, tcfg.grad_clip)?;
-            return Ok(StepLosses {
-                inverse: l,
-                ..Default::default()
-            });
-        }
+        Policy::Flat(mlp) => return flat_step(mlp, &batch, tcfg, main_opt),
         Policy::Planner {
             unet,
             inverse_dynamics,
@@ -419,6 +406,26 @@ fn train_step(
         commitment: l_commit,
         inverse: inv.to_scalar::<f32>()? as f64,
         codes_used: codes.len(),
+    })
+}
+
+/// Flat BC: regress the (normalised) action from language + the current latent.
+fn flat_step(
+    mlp: &crate::policy::language_mlp::LanguageMlp,
+    batch: &super::batches::Batch,
+    tcfg: &TrainConfig,
+    main_opt: &mut AdamW,
+) -> anyhow::Result<StepLosses> {
+    let pred = mlp.forward(&batch.skill)?;
+    let loss = (pred - &batch.window_actions)?.sqr()?.mean_all()?;
+    let l = loss.to_scalar::<f32>()? as f64;
+    if !l.is_finite() {
+        bail!("training diverged: action loss {l} (lower training.lr?)");
+    }
+    main_opt.step(&loss.backward()?, tcfg.grad_clip)?;
+    Ok(StepLosses {
+        inverse: l,
+        ..Default::default()
     })
 }
 
