@@ -15,6 +15,7 @@ use std::sync::Arc;
 use std::time::Instant;
 use tokio::sync::{Semaphore, oneshot};
 use tokio_stream::{Stream, StreamExt};
+use tracing::Instrument;
 use tonic::{Request, Response, Status, Streaming};
 
 /// Everything the handlers share.
@@ -112,6 +113,9 @@ impl PolicyService {
         )?
         .unwrap_or(info.model.diffusion.sampler);
         let co = self.episodes.checkout(&id)?;
+        if let Some(state) = &co.state {
+            tracing::Span::current().record("step", state.step);
+        }
         let new_instruction =
             if req.instruction.is_empty() || req.instruction.trim() == co.instruction {
                 None
@@ -157,6 +161,13 @@ impl PolicyService {
     }
 }
 
+/// The span every log line of one RPC carries: its name, the episode and (once known) the step.
+/// (The id is not validated yet: at most as many characters as a valid one are logged.)
+fn rpc_span(rpc: &'static str, episode: &str) -> tracing::Span {
+    let episode: String = episode.chars().take(128).collect();
+    tracing::info_span!("rpc", rpc, episode, step = tracing::field::Empty)
+}
+
 /// Episode ids: 1..=128 printable ASCII characters.
 fn episode_id(id: &str) -> Result<String, ServeError> {
     if id.is_empty() || id.len() > 128 || !id.bytes().all(|b| b.is_ascii_graphic()) {
@@ -200,7 +211,9 @@ impl pb::policy_server::Policy for PolicyService {
         req: Request<pb::StartEpisodeRequest>,
     ) -> Result<Response<pb::StartEpisodeResponse>, Status> {
         let start = Instant::now();
-        let r = self.start(req.into_inner()).await;
+        let req = req.into_inner();
+        let span = rpc_span("StartEpisode", &req.episode_id);
+        let r = self.start(req).instrument(span).await;
         self.finish("StartEpisode", start, r)
     }
 
@@ -220,7 +233,9 @@ impl pb::policy_server::Policy for PolicyService {
         req: Request<pb::PlanRequest>,
     ) -> Result<Response<pb::PlanResponse>, Status> {
         let start = Instant::now();
-        let r = self.step(req.into_inner(), start).await;
+        let req = req.into_inner();
+        let span = rpc_span("Plan", &req.episode_id);
+        let r = self.step(req, start).instrument(span).await;
         self.finish("Plan", start, r)
     }
 
@@ -268,7 +283,8 @@ impl pb::policy_server::Policy for PolicyService {
                 } else {
                     msg.episode_id = episode.clone().expect("set above");
                 }
-                let r = svc.step(msg, start).await;
+                let span = rpc_span("PlanStream", &msg.episode_id);
+                let r = svc.step(msg, start).instrument(span).await;
                 let reply = svc.finish("PlanStream", start, r).map(Response::into_inner);
                 if tx.send(reply).await.is_err() {
                     break;
