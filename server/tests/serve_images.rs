@@ -5,7 +5,7 @@
 mod common;
 
 use common::server::{Server, start_episode};
-use skilldiffuser::policy::spec::{ActionSpec, ObservationSpec};
+use skilldiffuser::policy::spec::{ActionSpec, Dtype, ObservationKind, ObservationSpec};
 use skilldiffuser::serve::pb::{self, observation::Kind};
 use skilldiffuser::train::dataset::{self, EpisodeData, EpisodeMeta, Observations};
 use std::path::Path;
@@ -58,13 +58,13 @@ fn write_image_left_right(dir: &Path) {
         })
         .collect();
     let obs = ObservationSpec {
-        kind: "image".into(),
+        kind: ObservationKind::Image,
         shape: vec![SIDE, SIDE, 3],
-        dtype: "uint8".into(),
+        dtype: Dtype::Uint8,
     };
     let act = ActionSpec {
         shape: vec![2],
-        dtype: "float32".into(),
+        dtype: Dtype::Float32,
         low: vec![-1.0; 2],
         high: vec![1.0; 2],
     };

@@ -51,9 +51,9 @@ pub fn policy_info(info: &ModelInfo, limits: &Limits) -> pb::PolicyInfo {
         checkpoint_sha256: info.sha256.clone(),
         server_version: env!("CARGO_PKG_VERSION").into(),
         observation: Some(pb::ObservationSpec {
-            kind: m.observation.kind().into(),
+            kind: m.observation.kind().name().into(),
             shape: m.observation.shape().iter().map(|&d| d as u32).collect(),
-            dtype: m.observation.dtype().into(),
+            dtype: m.observation.kind().dtype().name().into(),
             encoder: match &m.observation {
                 ObservationConfig::Image(c) => c.encoder.name(),
                 ObservationConfig::State { .. } => String::new(),
@@ -181,7 +181,7 @@ pub fn observation(
         }
         (cfg, _) => Err(ServeError::invalid(
             "observation",
-            format!("this model takes {} observations", cfg.kind()),
+            format!("this model takes {} observations", cfg.kind().name()),
         )),
     }
 }

@@ -15,8 +15,8 @@ use std::sync::Arc;
 use std::time::Instant;
 use tokio::sync::{Semaphore, oneshot};
 use tokio_stream::{Stream, StreamExt};
-use tracing::Instrument;
 use tonic::{Request, Response, Status, Streaming};
+use tracing::Instrument;
 
 /// Everything the handlers share.
 #[derive(Clone)]

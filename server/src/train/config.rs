@@ -1,7 +1,7 @@
 //! Training settings and the `--config` file (`{"model": {...}, "training": {...}}`).
 
 use crate::policy::ModelConfig;
-use crate::policy::spec::DataSpec;
+use crate::policy::spec::{DataSpec, ObservationKind};
 use anyhow::{Context, ensure};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -129,10 +129,11 @@ impl TrainFile {
             },
         };
         let mut m = raw.model;
-        let obs = match data.observation.kind.as_str() {
-            "state" => serde_json::json!({"kind": "state", "dim": data.observation.shape[0]}),
-            _ => {
-                serde_json::json!({"kind": "image", "height": data.observation.shape[0], "width": data.observation.shape[1]})
+        let shape = &data.observation.shape;
+        let obs = match data.observation.kind {
+            ObservationKind::State => serde_json::json!({"kind": "state", "dim": shape[0]}),
+            ObservationKind::Image => {
+                serde_json::json!({"kind": "image", "height": shape[0], "width": shape[1]})
             }
         };
         m.entry("observation").or_insert(obs);
@@ -156,9 +157,9 @@ pub fn check_against_data(model: &ModelConfig, data: &DataSpec) -> anyhow::Resul
     let want = model.observation.shape();
     ensure!(
         data.observation.kind == model.observation.kind(),
-        "dataset observation.kind is {:?} but config model.observation.kind is {:?}",
-        data.observation.kind,
-        model.observation.kind()
+        "dataset observation.kind is {} but config model.observation.kind is {}",
+        data.observation.kind.name(),
+        model.observation.kind().name()
     );
     ensure!(
         data.observation.shape == want,

@@ -5,8 +5,8 @@
 //! `<key>.actions` `(T, A)` float32, where action t was taken at observation t. Shards are
 //! memory-mapped, so an episode is read only when it is asked for.
 
-use crate::policy::spec::{ActionSpec, DataSpec, ObservationSpec};
-use anyhow::{Context, bail, ensure};
+use crate::policy::spec::{ActionSpec, DataSpec, Dtype, ObservationKind, ObservationSpec};
+use anyhow::{Context, ensure};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::path::{Path, PathBuf};
@@ -101,22 +101,24 @@ impl Dataset {
             manifest.version
         );
         let obs = &manifest.observation;
-        match (obs.kind.as_str(), obs.dtype.as_str(), obs.shape.len()) {
-            ("state", "float32", 1) | ("image", "uint8", 3) => {}
-            _ => bail!(
-                "manifest.json: observation {{kind {:?}, dtype {:?}, shape {:?}}} is not supported (state/float32/[D] or image/uint8/[H,W,3])",
-                obs.kind,
-                obs.dtype,
-                obs.shape
-            ),
-        }
+        let rank = match obs.kind {
+            ObservationKind::State => 1,
+            ObservationKind::Image => 3,
+        };
         ensure!(
-            obs.kind != "image" || obs.shape[2] == 3,
+            obs.dtype == obs.kind.dtype() && obs.shape.len() == rank,
+            "manifest.json: observation {{kind {}, dtype {}, shape {:?}}} is not supported (state/float32/[D] or image/uint8/[H,W,3])",
+            obs.kind.name(),
+            obs.dtype.name(),
+            obs.shape
+        );
+        ensure!(
+            obs.kind != ObservationKind::Image || obs.shape[2] == 3,
             "manifest.json: observation.shape must end in 3 (RGB)"
         );
         let a = &manifest.action;
         ensure!(
-            a.shape.len() == 1 && a.dtype == "float32",
+            a.shape.len() == 1 && a.dtype == Dtype::Float32,
             "manifest.json: action must be float32 [A]"
         );
         ensure!(
@@ -188,17 +190,16 @@ impl Dataset {
             o.shape(),
             want
         );
-        let dt = if self.manifest.observation.kind == "state" {
-            safetensors::Dtype::F32
-        } else {
-            safetensors::Dtype::U8
+        let dt = match self.manifest.observation.dtype {
+            Dtype::Float32 => safetensors::Dtype::F32,
+            Dtype::Uint8 => safetensors::Dtype::U8,
         };
         ensure!(
             o.dtype() == dt,
             "episodes[{i}] ({}): observations are {:?}, the manifest says {}",
             e.key,
             o.dtype(),
-            self.manifest.observation.dtype
+            self.manifest.observation.dtype.name()
         );
         let a = self.tensor(i, "actions")?;
         let want = [e.length, self.manifest.action.shape[0]];
@@ -216,9 +217,9 @@ impl Dataset {
     /// Episode `i`'s observations.
     pub fn observations(&self, i: usize) -> anyhow::Result<Observations> {
         let t = self.tensor(i, "observations")?;
-        Ok(match self.manifest.observation.kind.as_str() {
-            "state" => Observations::State(f32s(t.data())),
-            _ => Observations::Image(t.data().to_vec()),
+        Ok(match self.manifest.observation.kind {
+            ObservationKind::State => Observations::State(f32s(t.data())),
+            ObservationKind::Image => Observations::Image(t.data().to_vec()),
         })
     }
 

@@ -4,7 +4,7 @@
 pub mod server;
 
 use skilldiffuser::policy::language::{LanguageEncoder, default_dir};
-use skilldiffuser::policy::spec::{ActionSpec, ObservationSpec};
+use skilldiffuser::policy::spec::{ActionSpec, Dtype, ObservationKind, ObservationSpec};
 use skilldiffuser::train::dataset::{self, EpisodeData, EpisodeMeta, Observations};
 use skilldiffuser::train::{TrainJob, train};
 use std::path::Path;
@@ -120,13 +120,13 @@ pub fn point_episode(instruction: &str, task: &str, obs: Vec<f32>, act: Vec<f32>
 /// Writes a synthetic dataset of 2-d point episodes (2-d states, 2-d actions in [−1, 1]).
 pub fn write_points(dir: &Path, eps: Vec<EpisodeData>) {
     let obs = ObservationSpec {
-        kind: "state".into(),
+        kind: ObservationKind::State,
         shape: vec![2],
-        dtype: "float32".into(),
+        dtype: Dtype::Float32,
     };
     let act = ActionSpec {
         shape: vec![2],
-        dtype: "float32".into(),
+        dtype: Dtype::Float32,
         low: vec![-1.0, -1.0],
         high: vec![1.0, 1.0],
     };

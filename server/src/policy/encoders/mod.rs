@@ -11,6 +11,7 @@ pub mod efficientnet;
 pub mod lorel_cnn;
 pub mod projection;
 
+use crate::policy::spec::{ObservationKind, ObservationSpec};
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
@@ -118,19 +119,20 @@ impl ObservationConfig {
         }
     }
 
-    /// `"state"` or `"image"`.
-    pub fn kind(&self) -> &'static str {
+    /// State or image.
+    pub fn kind(&self) -> ObservationKind {
         match self {
-            Self::State { .. } => "state",
-            Self::Image(_) => "image",
+            Self::State { .. } => ObservationKind::State,
+            Self::Image(_) => ObservationKind::Image,
         }
     }
 
-    /// Element type of an observation as it arrives: float32 states, uint8 RGB images.
-    pub fn dtype(&self) -> &'static str {
-        match self {
-            Self::State { .. } => "float32",
-            Self::Image(_) => "uint8",
+    /// The spec of the observations this encoder takes (what datasets and the API describe).
+    pub fn spec(&self) -> ObservationSpec {
+        ObservationSpec {
+            kind: self.kind(),
+            shape: self.shape(),
+            dtype: self.kind().dtype(),
         }
     }
 }
