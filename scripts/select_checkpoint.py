@@ -89,9 +89,13 @@ def main() -> None:
     p.add_argument("--suite", choices=["mt10", "lorel", "lorel-compose"], required=True)
     p.add_argument("--out", type=pathlib.Path, required=True)
     p.add_argument("--install", action="store_true", help="copy the best checkpoint into --run")
+    p.add_argument("--every", type=int, default=1,
+                   help="validate only the kept checkpoints whose step is a multiple of this "
+                        "(ones validated before are always in the curve)")
     p.add_argument("eval_args", nargs="*", help="after --: skilldiffuser-eval arguments")
     a = p.parse_args()
-    found = checkpoints(a.run)
+    found = [(step, ck) for step, ck in checkpoints(a.run)
+             if step % a.every == 0 or (a.out / "validation" / f"step-{step}" / "results.json").exists()]
     if not found:
         raise SystemExit(f"no kept checkpoints under {a.run}/training/checkpoints "
                          "(train with \"keep_checkpoints\": true)")
