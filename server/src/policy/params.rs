@@ -107,12 +107,7 @@ impl ParamStore {
         path: &Path,
         skip_prefixes: &[&str],
     ) -> anyhow::Result<()> {
-        let file = safetensors::SafeTensors::deserialize(bytes).map_err(|e| {
-            anyhow::anyhow!(
-                "{} is truncated or not a safetensors file: {e}",
-                path.display()
-            )
-        })?;
+        let file = deserialize(bytes, path)?;
         for (name, view) in file.tensors() {
             if !skip_prefixes.iter().any(|p| name.starts_with(p)) {
                 let t = safetensor_to_tensor(&view).with_context(|| format!("tensor `{name}`"))?;
@@ -129,12 +124,7 @@ impl ParamStore {
         path: &Path,
         optional_prefixes: &[&str],
     ) -> anyhow::Result<()> {
-        let file = safetensors::SafeTensors::deserialize(bytes).map_err(|e| {
-            anyhow::anyhow!(
-                "{} is truncated or not a safetensors file: {e}",
-                path.display()
-            )
-        })?;
+        let file = deserialize(bytes, path)?;
         let vars = self
             .vars
             .lock()
@@ -173,6 +163,15 @@ impl ParamStore {
         }
         Ok(())
     }
+}
+
+fn deserialize<'a>(bytes: &'a [u8], path: &Path) -> anyhow::Result<safetensors::SafeTensors<'a>> {
+    safetensors::SafeTensors::deserialize(bytes).map_err(|e| {
+        anyhow::anyhow!(
+            "{} is truncated or not a safetensors file: {e}",
+            path.display()
+        )
+    })
 }
 
 /// Converts one safetensors view (f32 only: our checkpoints are f32) into a CPU tensor.

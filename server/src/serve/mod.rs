@@ -130,12 +130,7 @@ pub async fn serve(
 ) -> anyhow::Result<()> {
     let metrics = metrics::Metrics::new();
     let (reporter, health) = tonic_health::server::health_reporter();
-    reporter
-        .set_not_serving::<pb::policy_server::PolicyServer<grpc::PolicyService>>()
-        .await;
-    reporter
-        .set_service_status("", tonic_health::ServingStatus::NotServing)
-        .await;
+    report(&reporter, tonic_health::ServingStatus::NotServing).await;
 
     let (service, ready) = policy_service(&cfg, metrics.clone());
     let limits = &cfg.limits;
@@ -253,12 +248,7 @@ fn spawn_health(
         match r {
             Some(Ok(info)) => {
                 tracing::info!(model = %info.model_id, sha256 = %info.sha256, "model loaded and warmed up; serving");
-                reporter
-                    .set_serving::<pb::policy_server::PolicyServer<grpc::PolicyService>>()
-                    .await;
-                reporter
-                    .set_service_status("", tonic_health::ServingStatus::Serving)
-                    .await;
+                report(&reporter, tonic_health::ServingStatus::Serving).await;
                 Ok(())
             }
             Some(Err(e)) => {
@@ -268,6 +258,20 @@ fn spawn_health(
             None => Err(anyhow::anyhow!("the model thread exited")),
         }
     })
+}
+
+/// Sets the health of the policy service and of the server as a whole ("").
+async fn report(
+    reporter: &tonic_health::server::HealthReporter,
+    status: tonic_health::ServingStatus,
+) {
+    reporter
+        .set_service_status(
+            <pb::policy_server::PolicyServer<grpc::PolicyService> as tonic::server::NamedService>::NAME,
+            status,
+        )
+        .await;
+    reporter.set_service_status("", status).await;
 }
 
 /// Health, reflection and the policy service on one router.
