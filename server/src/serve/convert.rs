@@ -9,6 +9,17 @@ use crate::policy::encoders::ObservationConfig;
 use crate::policy::packed::WeightPrecision;
 use crate::policy::{Observation, Sampler};
 
+/// Episode ids: 1..=128 printable ASCII characters.
+pub fn episode_id(id: &str) -> Result<String, ServeError> {
+    if id.is_empty() || id.len() > 128 || !id.bytes().all(|b| b.is_ascii_graphic()) {
+        return Err(ServeError::invalid(
+            "episode_id",
+            "must be 1-128 printable ASCII characters",
+        ));
+    }
+    Ok(id.to_owned())
+}
+
 /// Checks an instruction's text (its token count is checked when it is encoded).
 pub fn instruction(text: &str, limits: &Limits, field: &str) -> Result<String, ServeError> {
     let t = text.trim();

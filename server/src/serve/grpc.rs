@@ -85,7 +85,7 @@ impl PolicyService {
         let id = if req.episode_id.is_empty() {
             new_id()
         } else {
-            episode_id(&req.episode_id)?
+            convert::episode_id(&req.episode_id)?
         };
         let seed = req.seed.unwrap_or_else(random_seed);
         let emb = self.backend.encode(&text).await?;
@@ -105,7 +105,7 @@ impl PolicyService {
         let info = self.info()?;
         let _permit = self.admit()?;
         convert::message_size(prost::Message::encoded_len(&req), &self.limits)?;
-        let id = episode_id(&req.episode_id)?;
+        let id = convert::episode_id(&req.episode_id)?;
         let observation = convert::observation(req.observation.as_ref(), &info)?;
         let sampler = convert::sampler(
             req.sampler.as_ref(),
@@ -168,17 +168,6 @@ fn rpc_span(rpc: &'static str, episode: &str) -> tracing::Span {
     tracing::info_span!("rpc", rpc, episode, step = tracing::field::Empty)
 }
 
-/// Episode ids: 1..=128 printable ASCII characters.
-fn episode_id(id: &str) -> Result<String, ServeError> {
-    if id.is_empty() || id.len() > 128 || !id.bytes().all(|b| b.is_ascii_graphic()) {
-        return Err(ServeError::invalid(
-            "episode_id",
-            "must be 1-128 printable ASCII characters",
-        ));
-    }
-    Ok(id.to_owned())
-}
-
 fn random_seed() -> u64 {
     let t = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -222,7 +211,7 @@ impl pb::policy_server::Policy for PolicyService {
         req: Request<pb::EndEpisodeRequest>,
     ) -> Result<Response<pb::EndEpisodeResponse>, Status> {
         let start = Instant::now();
-        let r = episode_id(&req.into_inner().episode_id)
+        let r = convert::episode_id(&req.into_inner().episode_id)
             .and_then(|id| self.episodes.end(&id))
             .map(|steps| pb::EndEpisodeResponse { steps });
         self.finish("EndEpisode", start, r)
