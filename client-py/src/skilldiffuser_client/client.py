@@ -103,12 +103,19 @@ class Episode:
             self.episode_id, self.seed = r.episode_id, r.seed
 
     def plan(self, observation: np.ndarray, *, force_replan: bool = False,
-             ddim_steps: int | None = None) -> PlanResult:
-        """The action for ``observation`` (and the skill and plan behind it)."""
+             ddim_steps: int | None = None, instruction: str | None = None) -> PlanResult:
+        """The action for ``observation`` (and the skill and plan behind it).
+
+        ``instruction`` replaces the episode's instruction from this step on (``PlanRequest.
+        instruction``): a different one makes the server replan at this step, choosing the skill
+        for it; ``None`` (or the current one) keeps the episode's instruction.
+        """
         req = pb.PlanRequest(episode_id=self.episode_id, observation=observation_message(observation),
                              force_replan=force_replan)
         if ddim_steps is not None:
             req.sampler.ddim.steps = ddim_steps
+        if instruction is not None and instruction != self.instruction:
+            req.instruction = self.instruction = instruction
         if not self.stream:
             return _result(self._client._stub.Plan(req, timeout=self._client.timeout))
         if self._first:
