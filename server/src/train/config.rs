@@ -23,6 +23,9 @@ pub struct TrainConfig {
     pub weight_decay: f64,
     /// Linear learning-rate warm-up steps.
     pub warmup_steps: u64,
+    /// Where the learning rates end, as a fraction of their start: after the warm-up both
+    /// follow a cosine from 1 to this at `steps` (1: constant, the default).
+    pub lr_final_fraction: f64,
     /// Global gradient-norm clip of the main optimiser (0 = off).
     pub grad_clip: f64,
     /// λ in L_VQ + λ·L_diff. Only the skill predictor feels it (Adam normalises the U-Net's
@@ -57,6 +60,7 @@ impl Default for TrainConfig {
             inverse_lr: 1e-3,
             weight_decay: 1e-4,
             warmup_steps: 200,
+            lr_final_fraction: 1.0,
             grad_clip: 1.0,
             diffusion_loss_weight: 10.0,
             ema_decay: 0.995,
@@ -72,6 +76,21 @@ impl Default for TrainConfig {
 }
 
 impl TrainConfig {
+    /// Learning-rate multipliers at `step` (0-based): (warm-up × decay for the main optimiser,
+    /// decay for the inverse dynamics, which has no warm-up).
+    pub fn lr_scales(&self, step: u64) -> (f64, f64) {
+        let warm = ((step + 1) as f64 / self.warmup_steps.max(1) as f64).min(1.0);
+        let decay = if self.lr_final_fraction >= 1.0 || step < self.warmup_steps {
+            1.0
+        } else {
+            let span = self.steps.saturating_sub(self.warmup_steps).max(1) as f64;
+            let progress = ((step - self.warmup_steps) as f64 / span).min(1.0);
+            let cosine = 0.5 * (1.0 + (std::f64::consts::PI * progress).cos());
+            self.lr_final_fraction + (1.0 - self.lr_final_fraction) * cosine
+        };
+        (warm * decay, decay)
+    }
+
     /// Checks the settings, naming the first bad field.
     pub fn validate(&self) -> anyhow::Result<()> {
         ensure!(self.steps >= 1, "training.steps must be at least 1");
@@ -82,6 +101,10 @@ impl TrainConfig {
         ensure!(
             self.lr > 0.0 && self.inverse_lr > 0.0,
             "training.lr and training.inverse_lr must be positive"
+        );
+        ensure!(
+            (0.0..=1.0).contains(&self.lr_final_fraction),
+            "training.lr_final_fraction must be in [0, 1]"
         );
         ensure!(
             (0.0..1.0).contains(&self.ema_decay),
@@ -174,4 +197,29 @@ pub fn check_against_data(model: &ModelConfig, data: &DataSpec) -> anyhow::Resul
         model.action_dim
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn learning_rate_warms_up_then_follows_the_cosine_to_its_final_fraction() {
+        let constant = TrainConfig {
+            steps: 1000,
+            warmup_steps: 100,
+            ..Default::default()
+        };
+        assert_eq!(constant.lr_scales(49), (0.5, 1.0));
+        assert_eq!(constant.lr_scales(999), (1.0, 1.0));
+        let cosine = TrainConfig {
+            lr_final_fraction: 0.1,
+            ..constant
+        };
+        assert_eq!(cosine.lr_scales(49), (0.5, 1.0));
+        let (_, mid) = cosine.lr_scales(550);
+        assert!((mid - 0.55).abs() < 1e-9, "{mid}");
+        let (main, end) = cosine.lr_scales(1000);
+        assert!((main - 0.1).abs() < 1e-9 && (end - 0.1).abs() < 1e-9);
+    }
 }

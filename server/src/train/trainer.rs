@@ -279,8 +279,9 @@ impl Run {
         let started = Instant::now();
         let mut last = StepLosses::default();
         while self.step < tcfg.steps {
-            let lr_scale = ((self.step + 1) as f64 / tcfg.warmup_steps.max(1) as f64).min(1.0);
-            self.main_opt.params.lr = tcfg.lr * lr_scale;
+            let (main_scale, inverse_scale) = tcfg.lr_scales(self.step);
+            self.main_opt.params.lr = tcfg.lr * main_scale;
+            self.inv_opt.params.lr = tcfg.inverse_lr * inverse_scale;
             last = train_step(
                 model,
                 data,
