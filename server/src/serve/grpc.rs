@@ -289,3 +289,50 @@ impl pb::policy_server::Policy for PolicyService {
         )))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::serve::backend::BackendConfig;
+    use std::time::Duration;
+
+    /// A service whose model never loads (admission does not need one).
+    fn service(max_in_flight: usize) -> PolicyService {
+        let (backend, ready) = Backend::spawn(BackendConfig {
+            checkpoint: "/nonexistent".into(),
+            language_encoder: "/nonexistent".into(),
+            warmup_runs: 0,
+            weights: crate::policy::packed::WeightPrecision::F32,
+            sampler: None,
+        });
+        let limits = Limits {
+            max_episodes: 4,
+            episode_ttl: Duration::from_secs(60),
+            max_batch_size: 4,
+            max_in_flight,
+            max_instruction_bytes: 64,
+            max_message_bytes: 1 << 20,
+        };
+        PolicyService {
+            batcher: Batcher::spawn(backend.clone(), 4, Duration::ZERO),
+            backend,
+            ready,
+            episodes: EpisodeStore::new(4, limits.episode_ttl, |_| {}),
+            permits: Arc::new(Semaphore::new(max_in_flight)),
+            limits,
+            metrics: Metrics::new(),
+        }
+    }
+
+    #[tokio::test]
+    async fn requests_beyond_max_in_flight_get_resource_exhausted_until_one_finishes() {
+        let svc = service(2);
+        let a = svc.admit().unwrap();
+        let _b = svc.admit().unwrap();
+        let err = svc.admit().unwrap_err();
+        assert!(matches!(err, ServeError::Overloaded(2)), "{err:?}");
+        assert_eq!(Status::from(err).code(), tonic::Code::ResourceExhausted);
+        drop(a);
+        assert!(svc.admit().is_ok(), "a finished request frees its permit");
+    }
+}
