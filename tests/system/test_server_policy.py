@@ -18,7 +18,7 @@ from skilldiffuser_client._pb import policy_pb2 as pb
 from skilldiffuser_client.client import observation_message
 from skilldiffuser_client.envs import MT10_ENV_ID
 
-README = pathlib.Path(__file__).resolve().parents[1] / "README.md"
+README = pathlib.Path(__file__).resolve().parents[2] / "client-py" / "README.md"
 README_ADDRESS = "127.0.0.1:50051"
 
 
