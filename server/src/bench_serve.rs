@@ -171,7 +171,7 @@ pub fn run(args: &BenchServeArgs) -> anyhow::Result<()> {
             .language_encoder
             .clone()
             .unwrap_or_else(crate::policy::language::default_dir);
-        let mut cfg = ServeConfig::new(args.checkpoint.clone(), enc);
+        let mut cfg = ServeConfig::new(args.checkpoint.clone(), enc)?;
         cfg.limits.max_batch_size = 64;
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
         let addr = format!("http://{}", listener.local_addr()?);

@@ -93,20 +93,19 @@ pub struct ServeConfig {
 }
 
 impl ServeConfig {
-    /// `skilldiffuser serve`'s defaults (its environment variables included) for `checkpoint`.
-    pub fn new(checkpoint: PathBuf, language_encoder: PathBuf) -> Self {
+    /// `skilldiffuser serve`'s defaults (its environment variables included) for `checkpoint`;
+    /// an error names a `SKILLDIFFUSER_*` variable that does not parse.
+    pub fn new(checkpoint: PathBuf, language_encoder: PathBuf) -> anyhow::Result<Self> {
         #[derive(clap::Parser)]
         struct Flags {
             #[command(flatten)]
             cfg: ServeConfig,
         }
         let mut cfg = <Flags as clap::Parser>::try_parse_from(["serve"])
-            .unwrap_or_else(|e| {
-                panic!("serve defaults (check the SKILLDIFFUSER_* environment): {e}")
-            })
+            .map_err(|e| anyhow::anyhow!("serve settings from the environment: {e}"))?
             .cfg;
         (cfg.checkpoint, cfg.language_encoder) = (checkpoint, language_encoder);
-        cfg
+        Ok(cfg)
     }
 }
 

@@ -26,7 +26,8 @@ impl Server {
         checkpoint: std::path::PathBuf,
         edit: impl FnOnce(&mut ServeConfig),
     ) -> Self {
-        let mut cfg = ServeConfig::new(checkpoint, skilldiffuser::policy::language::default_dir());
+        let mut cfg =
+            ServeConfig::new(checkpoint, skilldiffuser::policy::language::default_dir()).unwrap();
         edit(&mut cfg);
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let ml = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
