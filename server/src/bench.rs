@@ -80,7 +80,8 @@ pub struct Row {
     pub times_floor: f64,
 }
 
-fn median(mut xs: Vec<f64>) -> f64 {
+/// The median of `xs` (the upper one of an even count).
+pub(crate) fn median(mut xs: Vec<f64>) -> f64 {
     xs.sort_by(f64::total_cmp);
     xs[xs.len() / 2]
 }
@@ -127,7 +128,8 @@ pub fn probes() -> anyhow::Result<Probes> {
     })
 }
 
-fn resolve(name: &str) -> anyhow::Result<ModelConfig> {
+/// A config name of `--configs` (`default`, `paper` or a JSON file) as a model config.
+pub(crate) fn resolve(name: &str) -> anyhow::Result<ModelConfig> {
     Ok(match name {
         // The shipped default: the model section of configs/mt10-state.json on MT10's specs.
         "default" => {

@@ -4,13 +4,15 @@
 //! - [`policy`]: the method itself, pure candle (see `ARCHITECTURE.md`).
 //! - [`train`]: the dataset reader and the training loop behind `skilldiffuser train`.
 //! - [`serve`]: the gRPC policy server behind `skilldiffuser serve`.
-//! - [`bench`]: the replan timings behind `skilldiffuser bench`.
+//! - [`bench`]: the replan timings behind `skilldiffuser bench`; [`bench_train`]: the training
+//!   step timings behind `skilldiffuser bench-train`.
 //! - [`probe`]: the instruction-sensitivity probe behind `skilldiffuser probe-skills`.
 
 #![warn(clippy::undocumented_unsafe_blocks, clippy::missing_safety_doc)]
 
 pub mod bench;
 pub mod bench_serve;
+pub mod bench_train;
 pub mod policy;
 pub mod probe;
 pub mod serve;

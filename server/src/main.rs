@@ -29,6 +29,8 @@ enum Command {
     Health(HealthArgs),
     /// Serving latency (step, replan; unary, stream) and batching throughput on loopback.
     BenchServe(skilldiffuser::bench_serve::BenchServeArgs),
+    /// Time the trainer's step for model configs on synthetic data.
+    BenchTrain(skilldiffuser::bench_train::BenchTrainArgs),
     /// How much the skill predictor's output depends on the instruction, on dataset histories.
     ProbeSkills(skilldiffuser::probe::ProbeArgs),
 }
@@ -241,6 +243,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench(a) => skilldiffuser::bench::run(&a),
         Command::Health(a) => health(a),
         Command::BenchServe(a) => skilldiffuser::bench_serve::run(&a),
+        Command::BenchTrain(a) => skilldiffuser::bench_train::run(&a),
         Command::ProbeSkills(a) => skilldiffuser::probe::run(&a),
     }
 }

@@ -333,7 +333,8 @@ impl Run {
     }
 }
 
-fn train_step(
+/// One optimiser step of both optimisers on a fresh batch (what `bench-train` times).
+pub fn train_step(
     model: &SkillDiffuser,
     data: &LatentData,
     tcfg: &TrainConfig,

@@ -1,0 +1,129 @@
+//! `skilldiffuser bench-train`: the wall time of the trainer's own step for a model config, on
+//! synthetic data of the config's shapes (no dataset or encoder needed), beside the machine's
+//! sgemm rate: where making training fast starts (docs/speed.md).
+
+use crate::bench::{median, probes, resolve};
+use crate::policy::model::{SkillDiffuser, UnetWeights};
+use crate::policy::params::ParamStore;
+use crate::policy::rng::Rng;
+use crate::train::TrainConfig;
+use crate::train::adamw::{AdamW, AdamWParams};
+use crate::train::batches::{InstructionTable, LatentData, LatentEpisode};
+use crate::train::trainer::train_step;
+use candle_core::{Device, Tensor};
+use std::time::Instant;
+
+/// Synthetic episodes: enough windows that batches do not repeat within a run.
+const EPISODES: usize = 64;
+const EPISODE_LENGTH: usize = 50;
+const INSTRUCTIONS: usize = 8;
+const TOKENS: usize = 12;
+
+/// `skilldiffuser bench-train`.
+#[derive(clap::Args, Debug)]
+pub struct BenchTrainArgs {
+    /// Model configs to time: `default` (configs/mt10-state.json, run from the repository
+    /// root), `paper`, or a JSON file with a `model` section.
+    #[arg(long, value_delimiter = ',', default_value = "default,paper")]
+    pub configs: Vec<String>,
+    /// H-windows per step.
+    #[arg(long, default_value_t = TrainConfig::default().batch_size)]
+    pub batch_size: usize,
+    /// Untimed steps first (first-touch allocations, codebook initialisation).
+    #[arg(long, default_value_t = 3)]
+    pub warmup: usize,
+    /// Timed steps; the median is printed.
+    #[arg(long, default_value_t = 10)]
+    pub steps: usize,
+}
+
+/// Random normalised latents, actions and instruction tokens of `cfg`'s shapes.
+fn synthetic(cfg: &crate::policy::ModelConfig, rng: &mut Rng) -> anyhow::Result<LatentData> {
+    let (d, a) = (cfg.observation.latent_dim(), cfg.action_dim);
+    let uniform = |rng: &mut Rng, n: usize| -> Vec<f32> {
+        (0..n).map(|_| (2.0 * rng.uniform() - 1.0) as f32).collect()
+    };
+    let episodes = (0..EPISODES)
+        .map(|e| LatentEpisode {
+            latents: uniform(rng, EPISODE_LENGTH * d),
+            actions: uniform(rng, EPISODE_LENGTH * a),
+            instruction: e % INSTRUCTIONS,
+            length: EPISODE_LENGTH,
+        })
+        .collect();
+    let hidden = cfg.language.hidden_size;
+    let table = InstructionTable {
+        tokens: Tensor::from_vec(
+            rng.normal_vec(INSTRUCTIONS * TOKENS * hidden),
+            (INSTRUCTIONS, TOKENS, hidden),
+            &Device::Cpu,
+        )?,
+        mask: Tensor::ones(
+            (INSTRUCTIONS, TOKENS),
+            candle_core::DType::U32,
+            &Device::Cpu,
+        )?,
+    };
+    let mut data = LatentData::new(episodes, table, d, a);
+    data.delta_scale = data.displacement_scale(cfg.horizon);
+    Ok(data)
+}
+
+/// Median milliseconds per training step of one config.
+fn time_config(name: &str, args: &BenchTrainArgs) -> anyhow::Result<(usize, f64)> {
+    let cfg = resolve(name)?;
+    cfg.validate()?;
+    let tcfg = TrainConfig {
+        batch_size: args.batch_size,
+        ..Default::default()
+    };
+    let mut rng = Rng::new(tcfg.seed);
+    let data = synthetic(&cfg, &mut rng)?;
+    let store = ParamStore::new(tcfg.seed);
+    let model = SkillDiffuser::new(store.var_builder(), &cfg, UnetWeights::Trained)?;
+    let params = |lr| AdamWParams {
+        lr,
+        beta1: 0.9,
+        beta2: 0.999,
+        eps: 1e-8,
+        weight_decay: tcfg.weight_decay,
+    };
+    let vars =
+        |p: Vec<String>| store.vars_with_prefix(&p.iter().map(String::as_str).collect::<Vec<_>>());
+    let mut main = AdamW::new(vars(SkillDiffuser::main_prefixes()), params(tcfg.lr))?;
+    let mut inverse = AdamW::new(
+        vars(SkillDiffuser::inverse_prefixes()),
+        params(tcfg.inverse_lr),
+    )?;
+    let parameters = store.count(&[""]);
+    let mut step = || train_step(&model, &data, &tcfg, &mut main, &mut inverse, &mut rng);
+    for _ in 0..args.warmup {
+        step()?;
+    }
+    let mut times = Vec::with_capacity(args.steps);
+    for _ in 0..args.steps.max(1) {
+        let t = Instant::now();
+        step()?;
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    Ok((parameters, median(times)))
+}
+
+/// Times every config and prints one table row each.
+pub fn run(args: &BenchTrainArgs) -> anyhow::Result<()> {
+    let p = probes()?;
+    println!(
+        "sgemm {:.0} GFLOP/s on {} thread(s); batch {}, median of {} steps after {} untimed",
+        p.sgemm_gflops, p.threads, args.batch_size, args.steps, args.warmup
+    );
+    println!("\n| config | parameters | ms / step | steps / hour |\n|---|---|---|---|");
+    for name in &args.configs {
+        let (parameters, ms) = time_config(name, args)?;
+        println!(
+            "| {name} | {:.2} M | {ms:.1} | {:.0} |",
+            parameters as f64 / 1e6,
+            3.6e6 / ms
+        );
+    }
+    Ok(())
+}
