@@ -7,9 +7,8 @@ use crate::policy::model::{SkillDiffuser, UnetWeights};
 use crate::policy::params::ParamStore;
 use crate::policy::rng::Rng;
 use crate::train::TrainConfig;
-use crate::train::adamw::{AdamW, AdamWParams};
 use crate::train::batches::{InstructionTable, LatentData, LatentEpisode};
-use crate::train::trainer::train_step;
+use crate::train::step::{optimisers, train_step};
 use candle_core::{Device, Tensor};
 use std::time::Instant;
 
@@ -81,20 +80,7 @@ fn time_config(name: &str, args: &BenchTrainArgs) -> anyhow::Result<(usize, f64)
     let data = synthetic(&cfg, &mut rng)?;
     let store = ParamStore::new(tcfg.seed);
     let model = SkillDiffuser::new(store.var_builder(), &cfg, UnetWeights::Trained)?;
-    let params = |lr| AdamWParams {
-        lr,
-        beta1: 0.9,
-        beta2: 0.999,
-        eps: 1e-8,
-        weight_decay: tcfg.weight_decay,
-    };
-    let vars =
-        |p: Vec<String>| store.vars_with_prefix(&p.iter().map(String::as_str).collect::<Vec<_>>());
-    let mut main = AdamW::new(vars(SkillDiffuser::main_prefixes()), params(tcfg.lr))?;
-    let mut inverse = AdamW::new(
-        vars(SkillDiffuser::inverse_prefixes()),
-        params(tcfg.inverse_lr),
-    )?;
+    let (mut main, mut inverse) = optimisers(&store, &tcfg)?;
     let parameters = store.count(&[""]);
     let mut step = || train_step(&model, &data, &tcfg, &mut main, &mut inverse, &mut rng);
     for _ in 0..args.warmup {

@@ -8,6 +8,7 @@ mod encoder_pretrain;
 mod latents;
 mod progress;
 mod snapshot;
+pub mod step;
 pub mod trainer;
 
 pub use config::{TrainConfig, TrainFile};
