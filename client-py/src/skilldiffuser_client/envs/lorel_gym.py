@@ -26,13 +26,13 @@ from __future__ import annotations
 
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
 from .lorel import ACTION_DIM, FRAME_SKIP, GRIPPER, LorelEnv
 from .lorel_instructions import COMPOSITIONS, eval_instructions
 from .lorel_tasks import BY_PHRASE, TASKS, Motion, eval_init, holds_all
+from .sim_env import SimEnv
 
 STARTS = ("eval", "play")
 
@@ -64,7 +64,7 @@ def resolve_task(task: str | None, instruction: str | None) -> tuple[str, tuple[
     return task, motions, instruction or task
 
 
-class LorelSawyerEnv(gym.Env[np.ndarray, np.ndarray]):
+class LorelSawyerEnv(SimEnv):
     """The LOReL-style tabletop with a task and an instruction (see the module docstring)."""
 
     # 1 / dt: one step is FRAME_SKIP physics steps of 2.5 ms (a test holds the two together).
@@ -115,13 +115,3 @@ class LorelSawyerEnv(gym.Env[np.ndarray, np.ndarray]):
         r = self.sim.step(action)
         success = holds_all(self.motions, self._initial, r.state)
         return r.observation, float(success), success, False, dict(success=success, state=r.state)
-
-    def render(self) -> np.ndarray | None:
-        if self.render_mode is None:
-            gym.logger.warn("render() without a render_mode: make the environment with "
-                            "render_mode='rgb_array'")
-            return None
-        return self.sim.render()
-
-    def close(self) -> None:
-        self.sim.close()

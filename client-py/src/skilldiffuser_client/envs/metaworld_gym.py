@@ -19,14 +19,14 @@ from __future__ import annotations
 
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
 from .metaworld import EVAL_BENCHMARK_SEED, MT10_INSTRUCTIONS, Mt10Env, cached_mt10
+from .sim_env import SimEnv
 
 
-class MetaWorldMT10Env(gym.Env[np.ndarray, np.ndarray]):
+class MetaWorldMT10Env(SimEnv):
     """One MT10 task (``task``, e.g. ``"reach-v3"``); ``instruction`` defaults to the paper's
     annotation of the task (:data:`.metaworld.MT10_INSTRUCTIONS`). See the module docstring."""
 
@@ -77,15 +77,6 @@ class MetaWorldMT10Env(gym.Env[np.ndarray, np.ndarray]):
         info = {**r.info, "success": r.success, "state": r.state}
         return r.observation, r.reward, r.success and self.terminate_on_success, r.truncated, info
 
-    def render(self) -> np.ndarray | None:
-        if self.render_mode is None:
-            gym.logger.warn("render() without a render_mode: make the environment with "
-                            "render_mode='rgb_array'")
-            return None
-        return self.sim.render()
-
-    def close(self) -> None:
-        self.sim.close()
 
 
 def _state_bounds(sim: Mt10Env) -> tuple[np.ndarray, np.ndarray]:
