@@ -4,12 +4,14 @@ reproducibility across worker splits, image datasets."""
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 from safetensors.numpy import load_file
 
 from skilldiffuser_client import cli
 from skilldiffuser_client.collect_lorel import LorelCollectConfig, collect_lorel, label_statistics
+from skilldiffuser_client.envs.lorel_phrasings import EVALUATION_ONLY_WORDS, PHRASINGS
 from skilldiffuser_client.envs.lorel_tasks import BY_PHRASE, motions_between
 
 
@@ -67,3 +69,32 @@ def test_image_dataset(tmp_path):
         assert obs.dtype == np.uint8 and obs.shape == (20, 64, 64, 3)
         assert not np.array_equal(obs[0], obs[-1])  # the arm moved
         assert t[f"{e['key']}.states"].shape == (21, 12)
+
+
+def test_varied_phrasings_keep_the_episodes_and_the_evaluation_words_unseen(tmp_path):
+    seen = collect_lorel(LorelCollectConfig(out=tmp_path / "s", episodes=40, workers=1, bias=0.5))
+    varied = collect_lorel(LorelCollectConfig(out=tmp_path / "v", episodes=40, workers=1, bias=0.5,
+                                              phrasings="varied"))
+    assert [t for t, _ in seen.labels] == [t for t, _ in varied.labels]  # the same episodes
+    (_, es), (_, ev) = _load(tmp_path / "s"), _load(tmp_path / "v")
+    for (e, ts), (_, tv) in zip(es, ev, strict=True):
+        np.testing.assert_array_equal(ts[f"{e['key']}.actions"], tv[f"{e['key']}.actions"])
+    assert len({i for _, i in varied.labels}) > len({i for _, i in seen.labels})
+    for task, instruction in varied.labels:  # each part is a phrasing of its motion, in some order
+        parts = instruction.split(" and ")
+        motions = [BY_PHRASE[p] for p in task.split(" and ")]
+        assert len(parts) == len(motions)
+        assert all(any(p in PHRASINGS[m] for m in motions) for p in parts)
+
+
+def test_the_phrasing_grammar_never_uses_an_evaluation_only_word():
+    from skilldiffuser_client.envs.lorel_instructions import eval_instructions
+
+    unseen = {"shut", "pull", "container", "rotate", "tap", "push", "dark", "light", "cup"}
+    assert unseen <= EVALUATION_ONLY_WORDS
+    evaluation = {e.instruction for e in eval_instructions()}
+    for m, phrasings in PHRASINGS.items():
+        assert phrasings[0] == m.phrase and len(set(phrasings)) == len(phrasings) >= 10
+        for p in phrasings:
+            assert not set(re.findall(r"[a-z]+", p)) & EVALUATION_ONLY_WORDS, p
+            assert p == m.phrase or p not in evaluation, p

@@ -33,6 +33,9 @@ def collect_main(argv: list[str] | None = None) -> int:
     lo.add_argument("--workers", type=int, default=2)
     lo.add_argument("--bias", type=float, default=0.0,
                     help="share of episodes of object-directed play (noisy experts of random motions)")
+    lo.add_argument("--phrasings", choices=["seen", "varied"], default="seen",
+                    help="label words: the seen phrasing only, or drawn from a grammar that shares "
+                         "no word with the evaluation's unseen phrasings")
     a = p.parse_args(argv)
     if a.suite == "lorel":
         return _collect_lorel(a)
@@ -57,7 +60,8 @@ def _collect_lorel(a: argparse.Namespace) -> int:
     from .collect_lorel import LorelCollectConfig, collect_lorel, label_statistics  # noqa: PLC0415
 
     cfg = LorelCollectConfig(out=a.out, episodes=a.episodes, seed=a.seed, observation=a.observation,
-                             size=a.size, workers=a.workers, bias=a.bias)
+                             size=a.size, workers=a.workers, bias=a.bias,
+                             phrasings=a.phrasings)
     print(label_statistics(collect_lorel(cfg)))
     print(f"wrote {a.out / 'manifest.json'}")
     return 0

@@ -10,8 +10,11 @@ same motions in canonical order, and ``<key>.states`` holds the 21 states (20 + 
 episodes can be relabelled later.
 
 The phrasings are the seen phrasing of each evaluation task and, for motions no task evaluates,
-the same words ("move white mug left"): no unseen verb or noun of the evaluation (shut, pull,
-container, rotate, tap, push, dark, light, cup) ever appears in the training labels.
+the same words ("move white mug left"); with ``phrasings="varied"`` each motion's words are drawn
+from :mod:`.envs.lorel_phrasings` ("nudge white coffee mug left"). Either way no unseen verb or
+noun of the evaluation (shut, pull, container, rotate, tap, push, dark, light, cup) ever appears in
+the training labels. The trajectories do not depend on the phrasings (the label is drawn after the
+episode), so the two datasets of one seed hold the same episodes.
 
 ``bias`` > 0 makes that share of the episodes object-directed play: the actions are those of the
 waypoint expert (:mod:`.envs.lorel_expert`) of a random motion (favouring those random play
@@ -36,6 +39,7 @@ from tqdm import tqdm
 from .dataset import DatasetWriter, Recorded
 from .envs.lorel import MAX_STEPS, STATE_DIM, LorelEnv
 from .envs.lorel_expert import Expert
+from .envs.lorel_phrasings import varied_phrase
 from .envs.lorel_tasks import MOTIONS, label, motions_between
 
 BIAS_NOISE = 0.2
@@ -46,6 +50,7 @@ BIAS_WEIGHTS = {"open drawer": 4.0, "close drawer": 1.0, "turn faucet left": 0.5
 _BIAS_P = np.array([BIAS_WEIGHTS.get(m.phrase, 1.0) for m in MOTIONS])
 _BIAS_P = _BIAS_P / _BIAS_P.sum()
 CHUNK = 50  # episodes per job
+PHRASINGS = {"seen": None, "varied": varied_phrase}  # --phrasings → how each motion is worded
 
 
 @dataclass(frozen=True)
@@ -59,6 +64,7 @@ class LorelCollectConfig:
     size: int = 64
     workers: int = 2
     bias: float = 0.0
+    phrasings: str = "seen"  # or "varied"
 
 
 def play_episode(env: LorelEnv, rng: np.random.Generator, biased: bool
@@ -98,7 +104,7 @@ def _collect_chunk(args: tuple[LorelCollectConfig, int, int]) -> list[tuple[Reco
             biased = bool(rng.uniform() < cfg.bias)
             obs, act, states = play_episode(env, rng, biased)
             motions = motions_between(states[0], states[-1])
-            instruction = label(motions, rng)
+            instruction = label(motions, rng, PHRASINGS[cfg.phrasings])
             rec = None
             if instruction is not None:
                 rec = Recorded(" and ".join(m.phrase for m in motions), instruction, obs, act, True)
@@ -136,6 +142,8 @@ def collect_lorel(cfg: LorelCollectConfig) -> Collected:
     """Collects the dataset into ``cfg.out``; returns the kept episodes' labels."""
     if cfg.episodes < 1 or not 0.0 <= cfg.bias <= 1.0:
         raise ValueError("need episodes >= 1 and 0 <= bias <= 1")
+    if cfg.phrasings not in PHRASINGS:
+        raise ValueError(f"phrasings must be one of {sorted(PHRASINGS)}, got {cfg.phrasings!r}")
     shape = (STATE_DIM,) if cfg.observation == "state" else (cfg.size, cfg.size, 3)
     low, high = -np.ones(4, np.float32), np.ones(4, np.float32)
     writer = DatasetWriter(cfg.out, "lorel", shape, cfg.observation, low, high,

@@ -108,13 +108,16 @@ def motions_between(initial: np.ndarray, final: np.ndarray) -> list[Motion]:
     return [m for m in MOTIONS if m.holds(initial, final)]
 
 
-def label(motions: list[Motion], rng: np.random.Generator) -> str | None:
+def label(motions: list[Motion], rng: np.random.Generator, phrase=None) -> str | None:
     """The instruction for these motions: their phrases joined with " and " in random order (as
-    LOReL's collector does), or ``None`` when nothing moved."""
+    LOReL's collector does), or ``None`` when nothing moved. ``phrase(motion, rng)`` words each
+    motion (default: its seen phrasing, :attr:`Motion.phrase`)."""
     if not motions:
         return None
     order = rng.permutation(len(motions))
-    return " and ".join(motions[i].phrase for i in order)
+    if phrase is None:
+        return " and ".join(motions[i].phrase for i in order)
+    return " and ".join(phrase(motions[i], rng) for i in order)
 
 
 def eval_init(motions: tuple[Motion, ...], rng: np.random.Generator) -> tuple[dict[str, float], tuple]:
