@@ -24,6 +24,7 @@ use crate::policy::rng::Rng;
 use crate::policy::spec::DataSpec;
 use anyhow::{Context, bail};
 use candle_core::{Device, Tensor};
+use std::collections::HashMap;
 use std::io::Write;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -166,12 +167,15 @@ fn prepare_data(
             job.data.display()
         );
     }
+    // Distinct instructions in first-seen order (varied phrasings give ~10k of them).
     let mut instructions: Vec<String> = Vec::new();
+    let mut index: HashMap<&str, usize> = HashMap::new();
     for &i in &chosen {
-        let s = &ds.manifest.episodes[i].instruction;
-        if !instructions.contains(s) {
-            instructions.push(s.clone());
-        }
+        let s = ds.manifest.episodes[i].instruction.as_str();
+        index.entry(s).or_insert_with(|| {
+            instructions.push(s.to_owned());
+            instructions.len() - 1
+        });
     }
     let table = instruction_table(encoder, &instructions)?;
     let pretrained = job
@@ -203,10 +207,7 @@ fn prepare_data(
         .map(|(&i, (l, x))| LatentEpisode {
             latents: latent_limits.normalize(&l),
             actions: action_limits.normalize(&x),
-            instruction: instructions
-                .iter()
-                .position(|s| *s == ds.manifest.episodes[i].instruction)
-                .expect("listed above"),
+            instruction: index[ds.manifest.episodes[i].instruction.as_str()],
             length: ds.manifest.episodes[i].length,
         })
         .collect();
