@@ -80,3 +80,32 @@ def test_rust_trainer_accepts_it(tmp_path, binary, tiny_config, run_command):
     # episode 3 is flagged failed, so only successful episodes' instructions are listed
     assert sorted(cfg["instructions"]) == ["push the puck to the goal point", "reach the goal point"]
     assert (tmp_path / "m" / "model.safetensors").is_file()
+
+
+def test_rust_trainer_names_a_broken_shard(tmp_path, binary, tiny_config):
+    import subprocess
+
+    rng = np.random.default_rng(2)
+    w = DatasetWriter(tmp_path / "d", "mt10", (39,), "state", LOW, HIGH, episodes_per_shard=2)
+    for e in _episodes(rng, 4):
+        w.add(e)
+    w.close()
+
+    def train_error() -> str:
+        r = subprocess.run([binary, "train", "--data", tmp_path / "d", "--out", tmp_path / "m",
+                            "--config", tiny_config, "--steps", "1", "--quiet"],
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode != 0
+        return r.stderr
+
+    manifest = json.loads((tmp_path / "d" / "manifest.json").read_text())
+    shard = tmp_path / "d" / manifest["shards"][1]
+    whole = shard.read_bytes()
+    shard.write_bytes(whole[: len(whole) - 10])
+    err = train_error()
+    assert "shard-00001.safetensors is truncated or corrupt" in err and "panicked" not in err, err
+    shard.write_bytes(whole)
+    manifest["episodes"][2]["key"] = "no-such-episode"
+    (tmp_path / "d" / "manifest.json").write_text(json.dumps(manifest))
+    err = train_error()
+    assert "has no tensor no-such-episode.observations" in err and "panicked" not in err, err

@@ -78,8 +78,52 @@ pub struct Dataset {
     pub dir: PathBuf,
     /// Its manifest.
     pub manifest: Manifest,
-    shards: Vec<memmap2::Mmap>,
+    shards: Vec<Shard>,
     fingerprint: String,
+}
+
+/// One mapped shard with its safetensors header parsed once: a shard holds ~1000 episodes, and
+/// parsing its header for every tensor read made opening a 20k-episode dataset take minutes.
+struct Shard {
+    bytes: memmap2::Mmap,
+    /// Where the tensor data starts (after the 8-byte length and the JSON header).
+    data_start: usize,
+    header: safetensors::tensor::Metadata,
+}
+
+impl Shard {
+    fn open(path: &Path) -> anyhow::Result<Self> {
+        let f = std::fs::File::open(path)
+            .with_context(|| format!("opening shard {}", path.display()))?;
+        // SAFETY: shards are written once by the collector and only read here.
+        let bytes = unsafe { memmap2::Mmap::map(&f) }
+            .with_context(|| format!("mapping {}", path.display()))?;
+        let corrupt = |err: String| {
+            anyhow::anyhow!("shard {} is truncated or corrupt: {err}", path.display())
+        };
+        let (n, header) = safetensors::SafeTensors::read_metadata(&bytes)
+            .map_err(|err| corrupt(err.to_string()))?;
+        let data_start = 8 + n;
+        if bytes.len() != data_start + header.data_len() {
+            return Err(corrupt(format!(
+                "{} bytes, the header describes {}",
+                bytes.len(),
+                data_start + header.data_len()
+            )));
+        }
+        Ok(Self {
+            bytes,
+            data_start,
+            header,
+        })
+    }
+
+    fn tensor(&self, name: &str) -> Option<safetensors::tensor::TensorView<'_>> {
+        let info = self.header.info(name)?;
+        let (start, end) = info.data_offsets;
+        let data = &self.bytes[self.data_start + start..self.data_start + end];
+        safetensors::tensor::TensorView::new(info.dtype, info.shape.clone(), data).ok()
+    }
 }
 
 impl Dataset {
@@ -126,17 +170,11 @@ impl Dataset {
             "manifest.json: action.low/high need {} values",
             a.shape[0]
         );
-        let mut shards = Vec::new();
-        for s in &manifest.shards {
-            let p = dir.join(s);
-            let f = std::fs::File::open(&p)
-                .with_context(|| format!("opening shard {}", p.display()))?;
-            // SAFETY: shards are written once by the collector and only read here.
-            shards.push(
-                unsafe { memmap2::Mmap::map(&f) }
-                    .with_context(|| format!("mapping {}", p.display()))?,
-            );
-        }
+        let shards = manifest
+            .shards
+            .iter()
+            .map(|s| Shard::open(&dir.join(s)))
+            .collect::<anyhow::Result<Vec<_>>>()?;
         let ds = Self {
             dir: dir.to_path_buf(),
             fingerprint: crate::policy::language::hex(&Sha256::digest(&bytes)),
@@ -162,14 +200,8 @@ impl Dataset {
                 e.shard
             )
         })?;
-        let st = safetensors::SafeTensors::deserialize(shard).map_err(|err| {
-            anyhow::anyhow!(
-                "shard {} is truncated or corrupt: {err}",
-                self.manifest.shards[e.shard]
-            )
-        })?;
         let name = format!("{}.{what}", e.key);
-        st.tensor(&name).map_err(|_| {
+        shard.tensor(&name).ok_or_else(|| {
             anyhow::anyhow!(
                 "shard {} has no tensor {name} (episodes[{i}])",
                 self.manifest.shards[e.shard]
