@@ -4,13 +4,18 @@
 //! `scripts/setup-encoder.sh` under [`default_dir`]. The token-level outputs feed the skill
 //! predictor (with their padding masked there); the masked mean, L2-normalised, is the sentence
 //! embedding. The package's `tokenizer.json` pads every sentence to 128 tokens: that padding is
-//! switched off here. Embeddings are cached per instruction string.
+//! switched off here. Embeddings are cached per instruction string, within a byte budget
+//! (`cache.rs`).
+
+mod cache;
+
+pub use cache::CacheStats;
 
 use anyhow::{Context, bail};
+use cache::EmbeddingCache;
 use candle_core::{DType, Device, Tensor};
 use candle_transformers::models::bert::{BertModel, Config as BertConfig};
 use sha2::{Digest, Sha256};
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use tokenizers::{Tokenizer, TruncationParams};
@@ -49,10 +54,12 @@ pub struct LanguageEncoder {
     hidden: usize,
     max_tokens: usize,
     sha256: String,
-    cache: Mutex<HashMap<String, Arc<InstructionEmbedding>>>,
+    cache: Mutex<EmbeddingCache>,
 }
 
-const CACHE_LIMIT: usize = 4096;
+/// The cache's budget unless told (`serve --instruction-cache-bytes`): 64 MiB, about 670
+/// instructions of the longest (64 tokens, ~100 KB each), 3,500 of a typical 12-token one.
+pub const DEFAULT_CACHE_BYTES: usize = 64 << 20;
 
 impl LanguageEncoder {
     /// Loads the encoder from `dir` (config.json, tokenizer.json, model.safetensors); sentences
@@ -91,8 +98,27 @@ impl LanguageEncoder {
             hidden: cfg.hidden_size,
             max_tokens,
             sha256,
-            cache: Mutex::default(),
+            cache: Mutex::new(EmbeddingCache::new(DEFAULT_CACHE_BYTES)),
         })
+    }
+
+    /// The same encoder with a cache of at most `bytes` bytes (emptied).
+    pub fn with_cache_bytes(self, bytes: usize) -> Self {
+        Self {
+            cache: Mutex::new(EmbeddingCache::new(bytes)),
+            ..self
+        }
+    }
+
+    /// What the cache holds.
+    pub fn cache_stats(&self) -> CacheStats {
+        self.lock_cache().stats()
+    }
+
+    fn lock_cache(&self) -> std::sync::MutexGuard<'_, EmbeddingCache> {
+        self.cache
+            .lock()
+            .expect("encoder cache poisoned: this is a bug")
     }
 
     /// Width of a token (384).
@@ -126,13 +152,8 @@ impl LanguageEncoder {
 
     /// Encodes `text`, from the cache when it was seen before.
     pub fn encode(&self, text: &str) -> anyhow::Result<Arc<InstructionEmbedding>> {
-        if let Some(e) = self
-            .cache
-            .lock()
-            .expect("encoder cache poisoned: this is a bug")
-            .get(text)
-        {
-            return Ok(e.clone());
+        if let Some(e) = self.lock_cache().get(text) {
+            return Ok(e);
         }
         let enc = self
             .tokenizer
@@ -149,14 +170,7 @@ impl LanguageEncoder {
             tokens: out,
             pooled,
         });
-        let mut cache = self
-            .cache
-            .lock()
-            .expect("encoder cache poisoned: this is a bug");
-        if cache.len() >= CACHE_LIMIT {
-            cache.clear();
-        }
-        cache.insert(text.to_owned(), emb.clone());
+        self.lock_cache().insert(text, emb.clone());
         Ok(emb)
     }
 }
