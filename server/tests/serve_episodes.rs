@@ -143,3 +143,45 @@ async fn a_stream_is_one_episode_with_replies_in_order() {
     );
     server.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stream_cannot_restart_or_end_an_episode_it_did_not_start() {
+    let server = Server::start(|_| {}).await;
+    let mut c = server.client().await;
+    start_episode(&mut c, "u", common::LEFT, 1).await;
+    for k in 0..2 {
+        assert_eq!(c.plan(step("u", 0.0)).await.unwrap().into_inner().step, k);
+    }
+    // A stream opened with the id of a live episode is refused, and the episode goes on.
+    let first = |id: &str| pb::PlanRequest {
+        instruction: common::RIGHT.into(),
+        ..step(id, 0.0)
+    };
+    let mut replies = c
+        .plan_stream(tokio_stream::iter([first("u")]))
+        .await
+        .unwrap()
+        .into_inner();
+    let err = replies.message().await.unwrap_err();
+    assert_eq!(err.code(), Code::AlreadyExists, "{}", err.message());
+    assert_eq!(c.plan(step("u", 0.0)).await.unwrap().into_inner().step, 2);
+    // An episode restarted under a stream's id belongs to whoever restarted it: the stream's
+    // next step is refused, and the stream's end leaves the new episode alone.
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    let mut replies = c
+        .plan_stream(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    tx.send(first("s")).await.unwrap();
+    assert_eq!(replies.message().await.unwrap().unwrap().step, 0);
+    start_episode(&mut c, "s", common::LEFT, 9).await;
+    tx.send(step("", 0.0)).await.unwrap();
+    let err = replies.message().await.unwrap_err();
+    assert_eq!(err.code(), Code::Aborted, "{}", err.message());
+    drop(tx);
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let r = c.plan(step("s", 0.0)).await.unwrap().into_inner();
+    assert_eq!((r.step, r.seed), (0, 9));
+    server.stop().await;
+}

@@ -8,7 +8,7 @@
 use super::error::ServeError;
 use crate::policy::ModelConfig;
 use crate::policy::checkpoint::{self, LoadedModel};
-use crate::policy::language::{InstructionEmbedding, LanguageEncoder};
+use crate::policy::language::{CacheStats, InstructionEmbedding, LanguageEncoder};
 use crate::policy::packed::WeightPrecision;
 use crate::policy::planner::{StageTimes, StepInput, StepOutput, plan_step};
 use crate::policy::{EpisodeState, Observation, Sampler};
@@ -32,6 +32,9 @@ pub struct ModelInfo {
     pub max_tokens: usize,
     /// Precision of the planning U-Net's weights.
     pub weights: WeightPrecision,
+    /// A state model's training range per dimension (the latent normaliser's limits: a state
+    /// model's latent is its state), which requests are checked against; `None` for images.
+    pub state_range: Option<crate::policy::normalizer::Limits>,
 }
 
 /// One episode step waiting for the model.
@@ -59,7 +62,7 @@ pub struct PlanDone {
 enum Command {
     Encode {
         text: String,
-        reply: oneshot::Sender<Result<Arc<InstructionEmbedding>, ServeError>>,
+        reply: oneshot::Sender<Result<Encoded, ServeError>>,
     },
     Plan {
         sampler: Sampler,
@@ -68,6 +71,9 @@ enum Command {
         done: oneshot::Sender<()>,
     },
 }
+
+/// An encoded instruction, with what the instruction cache holds after it.
+type Encoded = (Arc<InstructionEmbedding>, CacheStats);
 
 /// The model's readiness: `None` while loading, then its info or the load error.
 pub type Readiness = watch::Receiver<Option<Result<Arc<ModelInfo>, String>>>;
@@ -91,6 +97,8 @@ pub struct BackendConfig {
     pub weights: WeightPrecision,
     /// Default sampler instead of the checkpoint's.
     pub sampler: Option<crate::policy::Sampler>,
+    /// Budget of the instruction-embedding cache, in bytes.
+    pub instruction_cache_bytes: usize,
 }
 
 impl Backend {
@@ -113,7 +121,8 @@ impl Backend {
                 while let Some(cmd) = rx.blocking_recv() {
                     match cmd {
                         Command::Encode { text, reply } => {
-                            let _ = reply.send(encode(&encoder, &text));
+                            let r = encode(&encoder, &text).map(|e| (e, encoder.cache_stats()));
+                            let _ = reply.send(r);
                         }
                         Command::Plan {
                             sampler,
@@ -130,8 +139,8 @@ impl Backend {
         (Self { tx }, ready_rx)
     }
 
-    /// Encodes an instruction (cached on the model thread).
-    pub async fn encode(&self, text: &str) -> Result<Arc<InstructionEmbedding>, ServeError> {
+    /// Encodes an instruction (cached on the model thread); with the cache's size after it.
+    pub async fn encode(&self, text: &str) -> Result<Encoded, ServeError> {
         let (reply, rx) = oneshot::channel();
         self.tx
             .send(Command::Encode {
@@ -152,7 +161,8 @@ fn load(cfg: &BackendConfig) -> anyhow::Result<(LoadedModel, LanguageEncoder, Mo
         loaded.model.cfg.diffusion.sampler = sampler;
     }
     let max_tokens = loaded.model.cfg.language.max_tokens;
-    let encoder = LanguageEncoder::load(&cfg.language_encoder, max_tokens)?;
+    let encoder = LanguageEncoder::load(&cfg.language_encoder, max_tokens)?
+        .with_cache_bytes(cfg.instruction_cache_bytes);
     let want = &loaded.provenance.language_encoder;
     if want.sha256 != encoder.sha256() {
         anyhow::bail!(
@@ -193,7 +203,14 @@ fn load(cfg: &BackendConfig) -> anyhow::Result<(LoadedModel, LanguageEncoder, Mo
         .checkpoint
         .file_name()
         .map_or_else(|| "model".into(), |n| n.to_string_lossy().into_owned());
+    let state_range = match loaded.model.cfg.observation {
+        crate::policy::encoders::ObservationConfig::State { .. } => {
+            Some(loaded.model.latent_norm.limits()?)
+        }
+        crate::policy::encoders::ObservationConfig::Image(_) => None,
+    };
     let info = ModelInfo {
+        state_range,
         model: loaded.model.cfg.clone(),
         provenance: loaded.provenance.clone(),
         sha256: loaded.sha256.clone(),

@@ -6,8 +6,21 @@ use super::backend::{ModelInfo, PlanDone};
 use super::error::ServeError;
 use super::pb;
 use crate::policy::encoders::ObservationConfig;
+use crate::policy::normalizer::Limits as Range;
 use crate::policy::packed::WeightPrecision;
 use crate::policy::{Observation, Sampler};
+
+/// How far outside its training range a state value may lie, in widths of that range. Further
+/// out the normalised input is nothing the model has seen, and near f32::MAX the arithmetic
+/// overflows: plans of ±inf and an action that no longer depends on the state. Such values are
+/// refused, not clamped, so a client's unit or indexing bug shows up as an error.
+pub const STATE_RANGE_MARGIN: f32 = 10.0;
+
+/// The values accepted for a dimension whose training range is `[lo, hi]`.
+pub fn accepted_range(lo: f32, hi: f32) -> (f32, f32) {
+    let w = hi - lo;
+    (lo - STATE_RANGE_MARGIN * w, hi + STATE_RANGE_MARGIN * w)
+}
 
 /// Episode ids: 1..=128 printable ASCII characters.
 pub fn episode_id(id: &str) -> Result<String, ServeError> {
@@ -152,6 +165,9 @@ pub fn observation(
                     format!("value {i} is {} (NaN/Inf)", s.values[i]),
                 ));
             }
+            if let Some(range) = &info.state_range {
+                within_range(&s.values, range)?;
+            }
             Ok(Observation::State(s.values.clone()))
         }
         (ObservationConfig::Image(c), pb::observation::Kind::Image(img)) => {
@@ -195,6 +211,26 @@ pub fn observation(
             format!("this model takes {} observations", cfg.kind().name()),
         )),
     }
+}
+
+/// Refuses a state with a value far outside its dimension's training range (see
+/// [`STATE_RANGE_MARGIN`]), naming the dimension and the range accepted.
+fn within_range(values: &[f32], range: &Range) -> Result<(), ServeError> {
+    let dims = values.iter().zip(range.lo.iter().zip(&range.hi));
+    for (i, (&v, (&lo, &hi))) in dims.enumerate() {
+        let (min, max) = accepted_range(lo, hi);
+        if !(min..=max).contains(&v) {
+            return Err(ServeError::invalid(
+                "observation.state.values",
+                format!(
+                    "value {i} is {v:e}, outside [{min}, {max}], the range accepted for dimension \
+                     {i} (its training range [{lo}, {hi}] widened by {STATE_RANGE_MARGIN}× its \
+                     width on each side)"
+                ),
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// Decodes a PNG to RGB8, refusing anything but a `w×h` 8-bit RGB or RGBA image.
@@ -282,6 +318,12 @@ pub fn plan_response(
             batch_size: done.batch_size as u32,
         }),
     }
+}
+
+/// Whether every number a client could act on (the action, the plan) is finite.
+pub fn all_finite(r: &pb::PlanResponse) -> bool {
+    let plan = r.planned_latents.as_ref().map_or(&[][..], |t| &t.data[..]);
+    r.action.iter().chain(plan).all(|v| v.is_finite())
 }
 
 /// A sampler as the API describes it.

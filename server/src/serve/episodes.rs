@@ -4,6 +4,11 @@
 //! the new state; if the request is dropped midway (the client went away), the guard puts the
 //! old state back, so an abandoned step never corrupts or wedges its episode. Time is tokio's,
 //! so tests can pause it.
+//!
+//! Ending or restarting an episode does not wait for a step in flight: it wins, and the step,
+//! whose result belongs to an episode that no longer exists, fails to commit (`ABORTED`). Each
+//! start of an id is a new *generation*, so a step checked out of the old episode can never
+//! write into the new one, nor a stream end an episode that was restarted under it.
 
 use super::error::ServeError;
 use crate::policy::EpisodeState;
@@ -17,7 +22,12 @@ use tokio::time::Instant;
 const EVICTED_MEMORY: usize = 16_384;
 
 struct Entry {
+    /// `None` while a step has it checked out.
     state: Option<EpisodeState>,
+    /// Steps committed so far (known even while a step is out).
+    steps: u64,
+    /// Which start of this id the entry is.
+    generation: u64,
     instruction: String,
     embedding: Arc<InstructionEmbedding>,
     last_used: Instant,
@@ -28,6 +38,7 @@ struct Inner {
     live: HashMap<String, Entry>,
     evicted: HashSet<String>,
     evicted_order: VecDeque<String>,
+    next_generation: u64,
 }
 
 impl Inner {
@@ -52,10 +63,21 @@ pub struct EpisodeStore {
     on_evict: Box<dyn Fn(usize) + Send + Sync>,
 }
 
+/// What `start` does when the id is already live.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum IfLive {
+    /// Start it afresh (StartEpisode).
+    Restart,
+    /// Refuse with `ALREADY_EXISTS` (a stream starts only episodes of its own).
+    Refuse,
+}
+
 /// A checked-out episode: its state is lent to one step.
 pub struct Checkout {
     store: Arc<EpisodeStore>,
     id: String,
+    /// The generation it was checked out of (see [`EpisodeStore::start`]).
+    pub generation: u64,
     /// The state before the step.
     pub state: Option<EpisodeState>,
     /// The episode's instruction.
@@ -96,39 +118,63 @@ impl EpisodeStore {
         self.len() == 0
     }
 
-    /// Starts `id` afresh (an existing episode of that id is reset).
+    /// Starts `id` afresh, or refuses if it is live and `if_live` says so; returns the new
+    /// episode's generation. A step in flight on the old episode will fail to commit.
     pub fn start(
         &self,
         id: &str,
         instruction: String,
         embedding: Arc<InstructionEmbedding>,
         seed: u64,
-    ) -> Result<(), ServeError> {
+        if_live: IfLive,
+    ) -> Result<u64, ServeError> {
         self.sweep();
         let mut inner = self.lock();
-        if !inner.live.contains_key(id) && inner.live.len() >= self.max {
+        let live = inner.live.contains_key(id);
+        if live && if_live == IfLive::Refuse {
+            return Err(ServeError::EpisodeExists(id.into()));
+        }
+        if !live && inner.live.len() >= self.max {
             return Err(ServeError::TooManyEpisodes(self.max));
         }
         inner.evicted.remove(id);
+        inner.next_generation += 1;
+        let generation = inner.next_generation;
         let entry = Entry {
             state: Some(EpisodeState::new(seed)),
+            steps: 0,
+            generation,
             instruction,
             embedding,
             last_used: Instant::now(),
         };
         inner.live.insert(id.to_owned(), entry);
-        Ok(())
+        Ok(generation)
     }
 
-    /// Ends `id`, returning how many steps it took.
+    /// Ends `id`, returning how many steps it committed (a step in flight does not count: it
+    /// will fail to commit).
     pub fn end(&self, id: &str) -> Result<u64, ServeError> {
         let mut inner = self.lock();
         match inner.live.remove(id) {
-            Some(e) => Ok(e.state.map_or(0, |s| s.step)),
+            Some(e) => Ok(e.steps),
             None if inner.evicted.contains(id) => {
                 Err(ServeError::EvictedEpisode(id.into(), self.ttl))
             }
             None => Err(ServeError::UnknownEpisode(id.into())),
+        }
+    }
+
+    /// Ends `id` if it is still the episode of `generation` (a stream ending its own episode,
+    /// which may have been restarted or ended by someone else meanwhile).
+    pub fn end_generation(&self, id: &str, generation: u64) {
+        let mut inner = self.lock();
+        if inner
+            .live
+            .get(id)
+            .is_some_and(|e| e.generation == generation)
+        {
+            inner.live.remove(id);
         }
     }
 
@@ -161,6 +207,7 @@ impl EpisodeStore {
         Ok(Checkout {
             store: self.clone(),
             id: id.to_owned(),
+            generation: e.generation,
             state: Some(state),
             instruction: e.instruction.clone(),
             embedding: e.embedding.clone(),
@@ -189,99 +236,44 @@ impl EpisodeStore {
 }
 
 impl Checkout {
-    /// Returns the new state (and, if the step changed it, the new instruction) to the store.
+    /// Returns the new state (and, if the step changed it, the new instruction) to the store;
+    /// fails if the episode was ended or restarted while the step was out.
     pub fn commit(
         mut self,
         state: EpisodeState,
         instruction: Option<(String, Arc<InstructionEmbedding>)>,
-    ) {
+    ) -> Result<(), ServeError> {
         self.state = None;
         let mut inner = self.store.lock();
-        if let Some(e) = inner.live.get_mut(&self.id) {
-            e.state = Some(state);
-            e.last_used = Instant::now();
-            if let Some((text, emb)) = instruction {
-                e.instruction = text;
-                e.embedding = emb;
-            }
+        let e = match inner.live.get_mut(&self.id) {
+            Some(e) if e.generation == self.generation => e,
+            Some(_) => return Err(ServeError::EpisodeSuperseded(self.id.clone(), "restarted")),
+            None => return Err(ServeError::EpisodeSuperseded(self.id.clone(), "ended")),
+        };
+        e.steps = state.step;
+        e.state = Some(state);
+        e.last_used = Instant::now();
+        if let Some((text, emb)) = instruction {
+            e.instruction = text;
+            e.embedding = emb;
         }
+        Ok(())
     }
 }
 
 impl Drop for Checkout {
+    /// An uncommitted step puts the old state back, unless its episode is gone or restarted.
     fn drop(&mut self) {
         if let Some(old) = self.state.take() {
             let mut inner = self.store.lock();
-            if let Some(e) = inner.live.get_mut(&self.id) {
-                e.state.get_or_insert(old);
+            if let Some(e) = inner.live.get_mut(&self.id)
+                && e.generation == self.generation
+            {
+                e.state = Some(old);
             }
         }
     }
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use candle_core::{DType, Device, Tensor};
-    use std::sync::atomic::{AtomicUsize, Ordering};
-
-    fn emb() -> Arc<InstructionEmbedding> {
-        Arc::new(InstructionEmbedding {
-            tokens: Tensor::zeros((1, 4), DType::F32, &Device::Cpu).unwrap(),
-            pooled: vec![],
-        })
-    }
-
-    #[tokio::test(start_paused = true)]
-    async fn idle_episodes_are_evicted_after_the_ttl_and_reported_as_evicted() {
-        let evicted = Arc::new(AtomicUsize::new(0));
-        let counter = evicted.clone();
-        let store = EpisodeStore::new(2, Duration::from_secs(10), move |n| {
-            counter.fetch_add(n, Ordering::SeqCst);
-        });
-        store.start("a", "x".into(), emb(), 1).unwrap();
-        store.start("b", "x".into(), emb(), 2).unwrap();
-        assert!(matches!(
-            store.start("c", "x".into(), emb(), 3),
-            Err(ServeError::TooManyEpisodes(2))
-        ));
-        tokio::time::advance(Duration::from_secs(6)).await;
-        drop(store.checkout("a").unwrap()); // touching "a" keeps it alive
-        tokio::time::advance(Duration::from_secs(6)).await;
-        assert_eq!(store.sweep(), 1);
-        assert!(matches!(
-            store.checkout("b"),
-            Err(ServeError::EvictedEpisode(..))
-        ));
-        assert!(matches!(
-            store.checkout("zzz"),
-            Err(ServeError::UnknownEpisode(_))
-        ));
-        assert_eq!(evicted.load(Ordering::SeqCst), 1);
-        store.start("c", "x".into(), emb(), 3).unwrap(); // room again
-        // A step on an expired episode evicts it on the spot, sweeper or not.
-        tokio::time::advance(Duration::from_secs(11)).await;
-        assert!(matches!(
-            store.checkout("c"),
-            Err(ServeError::EvictedEpisode(..))
-        ));
-        assert_eq!(evicted.load(Ordering::SeqCst), 2);
-    }
-
-    #[tokio::test(start_paused = true)]
-    async fn a_dropped_step_returns_the_state_and_a_busy_episode_is_refused() {
-        let store = EpisodeStore::new(4, Duration::from_secs(10), |_| {});
-        store.start("a", "x".into(), emb(), 1).unwrap();
-        let co = store.checkout("a").unwrap();
-        assert!(matches!(
-            store.checkout("a"),
-            Err(ServeError::EpisodeBusy(_))
-        ));
-        drop(co); // the client went away mid-step
-        let co = store.checkout("a").unwrap();
-        let mut s = co.state.clone().unwrap();
-        s.step = 5;
-        co.commit(s, None);
-        assert_eq!(store.end("a").unwrap(), 5);
-    }
-}
+mod tests;

@@ -23,6 +23,15 @@ pub enum ServeError {
     /// Another step of the same episode is being computed.
     #[error("episode {0:?} already has a step in flight; wait for its reply")]
     EpisodeBusy(String),
+    /// The episode was ended or restarted (`.1`) while this step was being computed; the
+    /// step's result belonged to the old episode and was discarded.
+    #[error("episode {0:?} was {1} while this step was in flight; its result was discarded")]
+    EpisodeSuperseded(String, &'static str),
+    /// A stream asked to start an episode whose id is live (streams start only their own).
+    #[error(
+        "episode {0:?} is already live; a PlanStream starts an episode of its own: use another id, or none for a server-generated one"
+    )]
+    EpisodeExists(String),
     /// The episode store is full.
     #[error(
         "the server already holds its maximum of {0} episodes; end some, or wait for idle ones to expire"
@@ -37,6 +46,10 @@ pub enum ServeError {
     /// A bug or a model failure.
     #[error("internal error: {0}")]
     Internal(String),
+    /// A message of the request could not be read (it does not decode, or is over the
+    /// transport's size limit): the status the transport gave it, passed on as it is.
+    #[error("{}", .0.message())]
+    Request(Status),
 }
 
 impl ServeError {
@@ -53,17 +66,22 @@ impl ServeError {
         match self {
             Self::InvalidArgument { .. } => Code::InvalidArgument,
             Self::UnknownEpisode(_) | Self::EvictedEpisode(..) => Code::NotFound,
-            Self::EpisodeBusy(_) => Code::Aborted,
+            Self::EpisodeBusy(_) | Self::EpisodeSuperseded(..) => Code::Aborted,
+            Self::EpisodeExists(_) => Code::AlreadyExists,
             Self::TooManyEpisodes(_) | Self::Overloaded(_) => Code::ResourceExhausted,
             Self::NotReady => Code::Unavailable,
             Self::Internal(_) => Code::Internal,
+            Self::Request(s) => s.code(),
         }
     }
 }
 
 impl From<ServeError> for Status {
     fn from(e: ServeError) -> Self {
-        Status::new(e.code(), e.to_string())
+        match e {
+            ServeError::Request(s) => s,
+            e => Status::new(e.code(), e.to_string()),
+        }
     }
 }
 

@@ -5,11 +5,12 @@ use super::Limits;
 use super::backend::{Backend, ModelInfo, PlanJob, Readiness};
 use super::batcher::{Batcher, Queued};
 use super::convert;
-use super::episodes::EpisodeStore;
+use super::episodes::{EpisodeStore, IfLive};
 use super::error::ServeError;
 use super::metrics::Metrics;
 use super::pb;
 use crate::policy::StepInput;
+use crate::policy::language::InstructionEmbedding;
 use std::pin::Pin;
 use std::sync::Arc;
 use std::time::Instant;
@@ -76,10 +77,19 @@ impl PolicyService {
         })
     }
 
+    /// Encodes an instruction on the model thread and publishes the cache's size.
+    async fn encode(&self, text: &str) -> Result<Arc<InstructionEmbedding>, ServeError> {
+        let (emb, cache) = self.backend.encode(text).await?;
+        self.metrics.record_instruction_cache(cache);
+        Ok(emb)
+    }
+
+    /// Starts an episode; returns it with its generation (what a stream owns).
     async fn start(
         &self,
         req: pb::StartEpisodeRequest,
-    ) -> Result<pb::StartEpisodeResponse, ServeError> {
+        if_live: IfLive,
+    ) -> Result<(pb::StartEpisodeResponse, u64), ServeError> {
         self.info()?;
         let text = convert::instruction(&req.instruction, &self.limits, "instruction")?;
         let id = if req.episode_id.is_empty() {
@@ -88,18 +98,21 @@ impl PolicyService {
             convert::episode_id(&req.episode_id)?
         };
         let seed = req.seed.unwrap_or_else(random_seed);
-        let emb = self.backend.encode(&text).await?;
-        self.episodes.start(&id, text, emb, seed)?;
-        Ok(pb::StartEpisodeResponse {
+        let emb = self.encode(&text).await?;
+        let generation = self.episodes.start(&id, text, emb, seed, if_live)?;
+        let resp = pb::StartEpisodeResponse {
             episode_id: id,
             seed,
-        })
+        };
+        Ok((resp, generation))
     }
 
-    /// One step of episode `req.episode_id`.
+    /// One step of episode `req.episode_id`; a stream passes the generation it started (`own`),
+    /// so that it never steps an episode someone else restarted under its id.
     async fn step(
         &self,
         req: pb::PlanRequest,
+        own: Option<u64>,
         started: Instant,
     ) -> Result<pb::PlanResponse, ServeError> {
         let info = self.info()?;
@@ -113,6 +126,9 @@ impl PolicyService {
         )?
         .unwrap_or(info.model.diffusion.sampler);
         let co = self.episodes.checkout(&id)?;
+        if own.is_some_and(|g| g != co.generation) {
+            return Err(ServeError::EpisodeSuperseded(id, "restarted"));
+        }
         if let Some(state) = &co.state {
             tracing::Span::current().record("step", state.step);
         }
@@ -121,7 +137,7 @@ impl PolicyService {
                 None
             } else {
                 let text = convert::instruction(&req.instruction, &self.limits, "instruction")?;
-                let emb = self.backend.encode(&text).await?;
+                let emb = self.encode(&text).await?;
                 Some((text, emb))
             };
         let mut episode = co
@@ -156,7 +172,14 @@ impl PolicyService {
         let seed = done.output.episode.seed;
         let resp =
             convert::plan_response(&id, &done, &info, seed, started.elapsed().as_nanos() as u64);
-        co.commit(done.output.episode, new_instruction);
+        // Validation keeps inputs within reach of the training range, so this is a bug if it
+        // fires; the check keeps an infinite or NaN action from ever reaching a robot.
+        if !convert::all_finite(&resp) {
+            return Err(ServeError::Internal(
+                "the planner produced a non-finite value: this is a bug".into(),
+            ));
+        }
+        co.commit(done.output.episode, new_instruction)?;
         Ok(resp)
     }
 }
@@ -202,7 +225,11 @@ impl pb::policy_server::Policy for PolicyService {
         let start = Instant::now();
         let req = req.into_inner();
         let span = rpc_span("StartEpisode", &req.episode_id);
-        let r = self.start(req).instrument(span).await;
+        let r = self
+            .start(req, IfLive::Restart)
+            .instrument(span)
+            .await
+            .map(|(resp, _)| resp);
         self.finish("StartEpisode", start, r)
     }
 
@@ -224,7 +251,7 @@ impl pb::policy_server::Policy for PolicyService {
         let start = Instant::now();
         let req = req.into_inner();
         let span = rpc_span("Plan", &req.episode_id);
-        let r = self.step(req, start).instrument(span).await;
+        let r = self.step(req, None, start).instrument(span).await;
         self.finish("Plan", start, r)
     }
 
@@ -234,105 +261,79 @@ impl pb::policy_server::Policy for PolicyService {
         &self,
         req: Request<Streaming<pb::PlanRequest>>,
     ) -> Result<Response<PlanStreamOut>, Status> {
-        let mut inbound = req.into_inner();
-        let svc = self.clone();
         let (tx, rx) = tokio::sync::mpsc::channel(4);
-        // One task per stream: requests are taken in order and each reply is sent before the
-        // next request is read, so replies come back in order. The episode lives as long as
-        // the stream.
-        tokio::spawn(async move {
-            let mut episode: Option<String> = None;
-            while let Some(msg) = inbound.next().await {
-                let start = Instant::now();
-                let Ok(mut msg) = msg else { break };
-                if episode.is_none() {
-                    let started = svc
-                        .start(pb::StartEpisodeRequest {
-                            episode_id: msg.episode_id.clone(),
-                            instruction: msg.instruction.clone(),
-                            seed: msg.seed,
-                        })
-                        .await;
-                    match started {
-                        Ok(s) => {
-                            msg.episode_id = s.episode_id.clone();
-                            msg.seed = None;
-                            episode = Some(s.episode_id);
-                        }
-                        Err(e) => {
-                            let _ = tx
-                                .send(
-                                    svc.finish::<pb::PlanResponse>("PlanStream", start, Err(e))
-                                        .map(Response::into_inner),
-                                )
-                                .await;
-                            break;
-                        }
-                    }
-                } else {
-                    msg.episode_id = episode.clone().expect("set above");
-                }
-                let span = rpc_span("PlanStream", &msg.episode_id);
-                let r = svc.step(msg, start).instrument(span).await;
-                let reply = svc.finish("PlanStream", start, r).map(Response::into_inner);
-                if tx.send(reply).await.is_err() {
-                    break;
-                }
-            }
-            if let Some(id) = episode {
-                let _ = svc.episodes.end(&id);
-                svc.metrics.active_episodes.set(svc.episodes.len() as i64);
-            }
-        });
+        tokio::spawn(self.clone().run_stream(req.into_inner(), tx));
         Ok(Response::new(Box::pin(
             tokio_stream::wrappers::ReceiverStream::new(rx),
         )))
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::serve::backend::BackendConfig;
-    use std::time::Duration;
+/// Where a stream's replies go.
+type Replies = tokio::sync::mpsc::Sender<Result<pb::PlanResponse, Status>>;
 
-    /// A service whose model never loads (admission does not need one).
-    fn service(max_in_flight: usize) -> PolicyService {
-        let (backend, ready) = Backend::spawn(BackendConfig {
-            checkpoint: "/nonexistent".into(),
-            language_encoder: "/nonexistent".into(),
-            warmup_runs: 0,
-            weights: crate::policy::packed::WeightPrecision::F32,
-            sampler: None,
-        });
-        let limits = Limits {
-            max_episodes: 4,
-            episode_ttl: Duration::from_secs(60),
-            max_batch_size: 4,
-            max_in_flight,
-            max_instruction_bytes: 64,
-            max_message_bytes: 1 << 20,
-        };
-        PolicyService {
-            batcher: Batcher::spawn(backend.clone(), 4, Duration::ZERO),
-            backend,
-            ready,
-            episodes: EpisodeStore::new(4, limits.episode_ttl, |_| {}),
-            permits: Arc::new(Semaphore::new(max_in_flight)),
-            limits,
-            metrics: Metrics::new(),
+impl PolicyService {
+    /// One task per stream: requests are taken in order and each reply is sent before the next
+    /// request is read, so replies come back in order. The first failure, of a step or of a
+    /// message that cannot be read, is the stream's final status (gRPC ends a stream with its
+    /// first error), so the task stops there. The episode lives as long as the stream.
+    async fn run_stream(self, mut inbound: Streaming<pb::PlanRequest>, tx: Replies) {
+        let mut own: Option<(String, u64)> = None;
+        while let Some(msg) = inbound.next().await {
+            let start = Instant::now();
+            let r = match msg {
+                Ok(msg) => self.stream_step(msg, &mut own, start).await,
+                Err(status) => Err(ServeError::Request(super::call::request_status(status))),
+            };
+            let failed = r.is_err();
+            let reply = self
+                .finish("PlanStream", start, r)
+                .map(Response::into_inner);
+            if tx.send(reply).await.is_err() || failed {
+                break;
+            }
+        }
+        if let Some((id, generation)) = own {
+            self.episodes.end_generation(&id, generation);
+            self.metrics.active_episodes.set(self.episodes.len() as i64);
         }
     }
 
-    #[tokio::test]
-    async fn requests_beyond_max_in_flight_get_resource_exhausted_until_one_finishes() {
-        let svc = service(2);
-        let a = svc.admit().unwrap();
-        let _b = svc.admit().unwrap();
-        let err = svc.admit().unwrap_err();
-        assert!(matches!(err, ServeError::Overloaded(2)), "{err:?}");
-        assert_eq!(Status::from(err).code(), tonic::Code::ResourceExhausted);
-        drop(a);
-        assert!(svc.admit().is_ok(), "a finished request frees its permit");
+    /// One message of a stream: the first starts the stream's own episode (never one that is
+    /// live: a stream must not restart, nor at its end delete, an episode it did not start).
+    async fn stream_step(
+        &self,
+        mut msg: pb::PlanRequest,
+        own: &mut Option<(String, u64)>,
+        start: Instant,
+    ) -> Result<pb::PlanResponse, ServeError> {
+        let generation = match own {
+            Some((id, generation)) => {
+                msg.episode_id = id.clone();
+                *generation
+            }
+            None => {
+                let req = pb::StartEpisodeRequest {
+                    episode_id: msg.episode_id.clone(),
+                    instruction: msg.instruction.clone(),
+                    seed: msg.seed,
+                };
+                let (started, generation) = self
+                    .start(req, IfLive::Refuse)
+                    .instrument(rpc_span("PlanStream", &msg.episode_id))
+                    .await?;
+                msg.episode_id = started.episode_id.clone();
+                msg.seed = None;
+                *own = Some((started.episode_id, generation));
+                generation
+            }
+        };
+        let span = rpc_span("PlanStream", &msg.episode_id);
+        self.step(msg, Some(generation), start)
+            .instrument(span)
+            .await
     }
 }
+
+#[cfg(test)]
+mod tests;

@@ -22,6 +22,10 @@ pub struct Metrics {
     pub evicted_episodes: IntCounter,
     /// Failed requests by status code.
     pub errors: IntCounterVec,
+    /// Bytes the instruction-embedding cache holds.
+    pub instruction_cache_bytes: IntGauge,
+    /// Instructions it holds.
+    pub instruction_cache_entries: IntGauge,
 }
 
 impl Metrics {
@@ -67,6 +71,16 @@ impl Metrics {
             &["code"],
         )
         .expect("valid metric");
+        let instruction_cache_bytes = IntGauge::new(
+            "skilldiffuser_instruction_cache_bytes",
+            "Bytes held by the instruction-embedding cache (bounded by --instruction-cache-bytes)",
+        )
+        .expect("valid metric");
+        let instruction_cache_entries = IntGauge::new(
+            "skilldiffuser_instruction_cache_entries",
+            "Instructions held by the instruction-embedding cache",
+        )
+        .expect("valid metric");
         for c in [
             Box::new(rpc_seconds.clone()) as Box<dyn prometheus::core::Collector>,
             Box::new(stage_seconds.clone()),
@@ -74,6 +88,8 @@ impl Metrics {
             Box::new(active_episodes.clone()),
             Box::new(evicted_episodes.clone()),
             Box::new(errors.clone()),
+            Box::new(instruction_cache_bytes.clone()),
+            Box::new(instruction_cache_entries.clone()),
         ] {
             registry.register(c).expect("unique metric names");
         }
@@ -85,7 +101,15 @@ impl Metrics {
             active_episodes,
             evicted_episodes,
             errors,
+            instruction_cache_bytes,
+            instruction_cache_entries,
         })
+    }
+
+    /// Publishes what the instruction cache holds (after each encode).
+    pub fn record_instruction_cache(&self, c: crate::policy::language::CacheStats) {
+        self.instruction_cache_bytes.set(c.bytes as i64);
+        self.instruction_cache_entries.set(c.entries as i64);
     }
 
     /// Records one finished planner step: its batch size and the time of each stage it ran.

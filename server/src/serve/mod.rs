@@ -8,6 +8,7 @@
 
 pub mod backend;
 pub mod batcher;
+pub mod call;
 pub mod convert;
 pub mod episodes;
 pub mod error;
@@ -86,6 +87,10 @@ pub struct ServeConfig {
     /// choose their own).
     #[arg(long, env = "SKILLDIFFUSER_SAMPLER")]
     pub sampler: Option<crate::policy::Sampler>,
+    /// Most bytes the instruction-embedding cache keeps (least recently used out first).
+    #[arg(long, env = "SKILLDIFFUSER_INSTRUCTION_CACHE_BYTES",
+          default_value_t = crate::policy::language::DEFAULT_CACHE_BYTES)]
+    pub instruction_cache_bytes: usize,
     /// Seconds in-flight requests and open streams get after SIGTERM/ctrl-c.
     #[arg(long = "shutdown-grace-secs", env = "SKILLDIFFUSER_SHUTDOWN_GRACE_SECS",
           default_value = "10", value_parser = parse_secs, value_name = "SECS")]
@@ -157,8 +162,8 @@ pub async fn serve(
     let load = spawn_health(ready, reporter, stop_tx.clone());
 
     tracing::info!(addr = %listener.local_addr()?, "listening");
-    let server =
-        router(health, service, limits)?.serve_with_incoming_shutdown(incoming(listener), stop());
+    let server = router(health, service, limits, metrics.errors.clone())?
+        .serve_with_incoming_shutdown(incoming(listener), stop());
     // Graceful shutdown waits for every open stream; a client that keeps a stream open (a
     // health watch, an idle PlanStream) gets `shutdown_grace`, then is cut off.
     let grace = cfg.shutdown_grace;
@@ -195,6 +200,7 @@ fn policy_service(
         warmup_runs: cfg.warmup_runs,
         weights: cfg.weights,
         sampler: cfg.sampler,
+        instruction_cache_bytes: cfg.instruction_cache_bytes,
     });
     let limits = &cfg.limits;
     let batcher =
@@ -273,12 +279,18 @@ async fn report(
     reporter.set_service_status("", status).await;
 }
 
-/// Health, reflection and the policy service on one router.
+/// The router's services, each behind the call layer.
+type Router =
+    tonic::transport::server::Router<tower_layer::Stack<call::CallLayer, tower_layer::Identity>>;
+
+/// Health, reflection and the policy service on one router; the call layer counts the
+/// failures it answers in `errors`.
 fn router<H: tonic_health::pb::health_server::Health>(
     health: tonic_health::pb::health_server::HealthServer<H>,
     service: grpc::PolicyService,
     limits: &Limits,
-) -> anyhow::Result<tonic::transport::server::Router> {
+    errors: prometheus::IntCounterVec,
+) -> anyhow::Result<Router> {
     // Reflection in both versions: grpcurl speaks v1, Python's grpcio-reflection client v1alpha.
     let reflection = || {
         tonic_reflection::server::Builder::configure()
@@ -291,6 +303,7 @@ fn router<H: tonic_health::pb::health_server::Health>(
         .max_decoding_message_size(limits.max_message_bytes.saturating_mul(4))
         .max_encoding_message_size(limits.max_message_bytes.saturating_mul(4));
     Ok(tonic::transport::Server::builder()
+        .layer(call::CallLayer { errors })
         .add_service(health)
         .add_service(reflection().build_v1()?)
         .add_service(reflection().build_v1alpha()?)

@@ -1,6 +1,7 @@
 //! Shared test helpers: the language encoder and a tiny synthetic "left / right" task.
 #![allow(dead_code)]
 
+pub mod raw;
 pub mod server;
 
 use skilldiffuser::policy::language::{LanguageEncoder, default_dir};
