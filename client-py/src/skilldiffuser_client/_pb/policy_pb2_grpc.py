@@ -27,6 +27,12 @@ if _version_not_supported:
 
 class PolicyStub(object):
     """A policy server holding one trained SkillDiffuser checkpoint.
+
+    Which status each failure gets is tabled in the README ("Errors"); in short: bad input
+    INVALID_ARGUMENT naming the field (a message that does not decode too, with the decoder's
+    message), a message over 4 × max_message_bytes OUT_OF_RANGE, an unknown or evicted episode
+    NOT_FOUND, a step that lost a race for its episode ABORTED, a full server RESOURCE_EXHAUSTED,
+    a loading one UNAVAILABLE, a passed deadline DEADLINE_EXCEEDED, a bug INTERNAL.
     """
 
     def __init__(self, channel):
@@ -64,6 +70,12 @@ class PolicyStub(object):
 
 class PolicyServicer(object):
     """A policy server holding one trained SkillDiffuser checkpoint.
+
+    Which status each failure gets is tabled in the README ("Errors"); in short: bad input
+    INVALID_ARGUMENT naming the field (a message that does not decode too, with the decoder's
+    message), a message over 4 × max_message_bytes OUT_OF_RANGE, an unknown or evicted episode
+    NOT_FOUND, a step that lost a race for its episode ABORTED, a full server RESOURCE_EXHAUSTED,
+    a loading one UNAVAILABLE, a passed deadline DEADLINE_EXCEEDED, a bug INTERNAL.
     """
 
     def GetPolicyInfo(self, request, context):
@@ -74,29 +86,38 @@ class PolicyServicer(object):
         raise NotImplementedError('Method not implemented!')
 
     def StartEpisode(self, request, context):
-        """Starts (or, for an existing id, restarts) an episode.
+        """Starts (or, for an existing id, restarts) an episode. A restart does not wait for a step of
+        the old episode that is in flight: that step fails with ABORTED and its result is discarded.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
     def EndEpisode(self, request, context):
-        """Ends an episode and frees its state.
+        """Ends an episode and frees its state. `steps` counts the steps it completed; a step in flight
+        when it ends fails with ABORTED.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
     def Plan(self, request, context):
-        """One step of a started episode: the action for this observation.
+        """One step of a started episode: the action for this observation. A second step of the same
+        episode while one is in flight gets ABORTED.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
     def PlanStream(self, request_iterator, context):
-        """One episode per stream: the first request starts it (its instruction and seed), replies come
-        in order, and the episode ends when the stream does.
+        """One episode per stream: the first request starts it (its episode_id, empty for a
+        server-generated one, its instruction and seed), replies come in order, and the episode ends
+        when the stream does. A stream only ever starts an episode of its own: a first episode_id
+        that names a live episode gets ALREADY_EXISTS (the live episode is untouched). If a
+        StartEpisode restarts its episode, the stream's next step gets ABORTED (NOT_FOUND if an
+        EndEpisode ended it) and the stream's end leaves the new episode alone. The first failure
+        (of a step, or a message that does not decode or is over the size limit) is the stream's
+        final status.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
@@ -140,6 +161,12 @@ def add_PolicyServicer_to_server(servicer, server):
  # This class is part of an EXPERIMENTAL API.
 class Policy(object):
     """A policy server holding one trained SkillDiffuser checkpoint.
+
+    Which status each failure gets is tabled in the README ("Errors"); in short: bad input
+    INVALID_ARGUMENT naming the field (a message that does not decode too, with the decoder's
+    message), a message over 4 × max_message_bytes OUT_OF_RANGE, an unknown or evicted episode
+    NOT_FOUND, a step that lost a race for its episode ABORTED, a full server RESOURCE_EXHAUSTED,
+    a loading one UNAVAILABLE, a passed deadline DEADLINE_EXCEEDED, a bug INTERNAL.
     """
 
     @staticmethod
