@@ -5,8 +5,8 @@
 //! weights and fused forward-only ops ([`super::inference_ops`]), with no gradient.
 
 use super::inference_ops::{GroupNormMish, PackedConv};
-use super::layers::mish;
 use super::packed::{PackedMatrix, WeightPrecision};
+use super::train_ops::{AddOverRowsOp, GroupNormMishOp};
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use std::sync::Arc;
@@ -161,7 +161,8 @@ impl Module for Conv {
         patches
             .reshape((b * l_out, self.k * c_in))?
             .matmul(&w)?
-            .broadcast_add(&self.bias)?
+            .unsqueeze(0)? // (1, B·L_out, C_out)
+            .apply_op2(&self.bias.unsqueeze(0)?, AddOverRowsOp)? // bias gradient: one column sum
             .reshape((b, l_out, c_out))
     }
 }
@@ -252,7 +253,13 @@ impl Module for ConvBlock {
         let h = self.conv.forward(xs)?;
         match &self.fused {
             Some(op) => h.apply_op1_no_bwd(op.as_ref()),
-            None => mish(&self.norm.forward(&h)?),
+            None => h.apply_op3(
+                &self.norm.weight,
+                &self.norm.bias,
+                GroupNormMishOp {
+                    groups: self.norm.groups,
+                },
+            ),
         }
     }
 }

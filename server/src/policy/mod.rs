@@ -22,6 +22,7 @@ pub mod rng;
 pub mod schedule;
 pub mod skill_predictor;
 pub mod spec;
+pub mod train_ops;
 pub mod unet1d;
 pub mod vq;
 

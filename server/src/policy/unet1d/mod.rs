@@ -12,6 +12,7 @@
 use super::conv1d::{Conv, ConvBlock};
 use super::layers::{Mlp2, mish};
 use super::packed::WeightPrecision;
+use super::train_ops::AddOverRowsOp;
 use candle_core::{D, DType, Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
@@ -122,12 +123,12 @@ impl ResidualBlock {
     /// `xs (B, L, C_in)`, `emb_act = mish(emb) (B, E)` → `(B, L, C_out)`.
     fn forward(&self, xs: &Tensor, emb_act: &Tensor) -> Result<Tensor> {
         let e = match &self.emb_packed {
-            Some(packed) => packed.forward(&emb_act.unsqueeze(1)?)?,
-            None => self.emb_proj.forward(emb_act)?.unsqueeze(1)?,
-        }; // (B, 1, C_out)
+            Some(packed) => packed.forward(&emb_act.unsqueeze(1)?)?.squeeze(1)?,
+            None => self.emb_proj.forward(emb_act)?,
+        }; // (B, C_out), added at every position
         let h = self
             .block2
-            .forward(&self.block1.forward(xs)?.broadcast_add(&e)?)?;
+            .forward(&self.block1.forward(xs)?.apply_op2(&e, AddOverRowsOp)?)?;
         let r = match &self.residual {
             Some(conv) => conv.forward(xs)?,
             None => xs.clone(),
