@@ -10,16 +10,18 @@ use crate::policy::normalizer::Limits as Range;
 use crate::policy::packed::WeightPrecision;
 use crate::policy::{Observation, Sampler};
 
-/// How far outside its training range a state value may lie, in widths of that range. Further
-/// out the normalised input is nothing the model has seen, and near f32::MAX the arithmetic
-/// overflows: plans of ±inf and an action that no longer depends on the state. Such values are
-/// refused, not clamped, so a client's unit or indexing bug shows up as an error.
+/// How far outside its training range a state value may lie, in widths of that range (at least
+/// 1 unit wide: a dimension that hardly varied in the data, a gripper at 0.997-1.0, must not
+/// refuse ordinary values). Further out the normalised input is nothing the model has seen, and
+/// near f32::MAX the arithmetic overflows: plans of ±inf and an action that no longer depends
+/// on the state. Such values are refused, not clamped, so a client's unit or indexing bug shows
+/// up as an error.
 pub const STATE_RANGE_MARGIN: f32 = 10.0;
 
 /// The values accepted for a dimension whose training range is `[lo, hi]`.
 pub fn accepted_range(lo: f32, hi: f32) -> (f32, f32) {
-    let w = hi - lo;
-    (lo - STATE_RANGE_MARGIN * w, hi + STATE_RANGE_MARGIN * w)
+    let margin = STATE_RANGE_MARGIN * (hi - lo).max(1.0);
+    (lo - margin, hi + margin)
 }
 
 /// Episode ids: 1..=128 printable ASCII characters.
@@ -224,8 +226,9 @@ fn within_range(values: &[f32], range: &Range) -> Result<(), ServeError> {
                 "observation.state.values",
                 format!(
                     "value {i} is {v:e}, outside [{min}, {max}], the range accepted for dimension \
-                     {i} (its training range [{lo}, {hi}] widened by {STATE_RANGE_MARGIN}× its \
-                     width on each side)"
+                     {i} (its training range [{lo}, {hi}] widened on each side by \
+                     {STATE_RANGE_MARGIN}× its width, or by {STATE_RANGE_MARGIN} if it is \
+                     narrower than 1)"
                 ),
             ));
         }
@@ -337,5 +340,28 @@ pub fn sampler_to_pb(s: Sampler) -> pb::Sampler {
                 steps: steps as u32,
             }),
         }),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_accepted_state_range_is_the_training_range_widened_at_least_ten_units() {
+        assert_eq!(accepted_range(-1.0, 3.0), (-41.0, 43.0));
+        // A dimension that hardly varied in training still accepts ordinary values.
+        let (min, max) = accepted_range(0.9966, 1.0);
+        assert!((min..=max).contains(&-0.42) && min > -10.0 && max < 12.0);
+        let range = Range {
+            lo: vec![0.9966, -1.0],
+            hi: vec![1.0, 1.0],
+        };
+        assert!(within_range(&[-0.42, 0.5], &range).is_ok());
+        let err = within_range(&[0.0, 1e38], &range).unwrap_err().to_string();
+        assert!(
+            err.contains("value 1 is 1e38") && err.contains("dimension 1"),
+            "{err}"
+        );
     }
 }
