@@ -12,7 +12,9 @@
 //! message): tonic's prost codec answers INTERNAL, as if the server were broken. It is the
 //! caller's fault: INVALID_ARGUMENT, with the decoder's message (which names the message and
 //! field). A unary call's failure is a trailers-only response, rewritten here; a stream's
-//! arrives in its handler, which maps it with [`request_status`].
+//! arrives in its handler, which maps it with [`request_status`]. (A codec of our own would not
+//! need to recognise prost's message, but would change the generated code in `build.rs`;
+//! tests/serve_hostile.rs holds the recognition to every kind of bad message.)
 
 use prometheus::IntCounterVec;
 use std::future::Future;
@@ -66,10 +68,10 @@ where
         let timeout = grpc_timeout(req.headers());
         let call = self.inner.call(req);
         // Armed here, in `call`, not in the future: before tonic arms its own timer.
-        let expiry = timeout.map(tokio::time::sleep);
+        let expiry = timeout.map(|t| (t, tokio::time::sleep(t)));
         let errors = self.errors.clone();
         Box::pin(async move {
-            let Some(expiry) = expiry else {
+            let Some((timeout, expiry)) = expiry else {
                 return call.await.map(|r| undecodable_request(r, &errors));
             };
             tokio::select! {
@@ -77,7 +79,6 @@ where
                 r = call => r.map(|r| undecodable_request(r, &errors)),
                 () = expiry => {
                     errors.with_label_values(&["DeadlineExceeded"]).inc();
-                    let timeout = timeout.expect("a deadline: this is a bug");
                     let msg = format!("the call's deadline ({timeout:?}) passed before its reply");
                     Ok(Status::deadline_exceeded(msg).into_http())
                 }
