@@ -59,6 +59,9 @@ _EVALUATION_PHRASES = frozenset(s.strip(". ").lower() for s in _EVALUATION) - _S
 
 
 def _candidates(motion: Motion) -> list[str]:
+    nouns: tuple[str, ...]
+    templates: tuple[str, ...]
+    fill: dict[str, str]
     if motion.obj in ("drawer", "faucet"):
         nouns, templates, fill = _NOUNS[motion.obj], _TEMPLATES[(motion.obj, motion.direction)], {}
     else:
