@@ -216,6 +216,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Serve(a) => serve(a),
         Command::Train(a) => {
+            skilldiffuser::keep_freed_memory();
             let job = TrainJob {
                 data: a.data,
                 config: a.config,
@@ -243,7 +244,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench(a) => skilldiffuser::bench::run(&a),
         Command::Health(a) => health(a),
         Command::BenchServe(a) => skilldiffuser::bench_serve::run(&a),
-        Command::BenchTrain(a) => skilldiffuser::bench_train::run(&a),
+        Command::BenchTrain(a) => {
+            skilldiffuser::keep_freed_memory();
+            skilldiffuser::bench_train::run(&a)
+        }
         Command::ProbeSkills(a) => skilldiffuser::probe::run(&a),
     }
 }
