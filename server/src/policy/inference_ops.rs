@@ -99,10 +99,11 @@ fn lane_sum(xs: &[f32], f: impl Fn(f32) -> f32) -> f32 {
     acc.iter().sum::<f32>() + tail
 }
 
-/// GroupNorm then Mish of one sample `(L, C)` into `dst`.
+/// Per group of `groups` of one sample `(L, C)`: (means, variances), two passes. Shared by the
+/// planning op here and the training op ([`super::train_ops`]).
 #[inline(always)]
-fn group_norm_mish(op: &GroupNormMish, sample: &[f32], dst: &mut [f32], c: usize) {
-    let (groups, cg) = (op.groups, c / op.groups);
+pub(crate) fn group_moments(sample: &[f32], c: usize, groups: usize) -> (Vec<f32>, Vec<f32>) {
+    let cg = c / groups;
     let n = (sample.len() / c * cg) as f32;
     let mut mean = vec![0f32; groups];
     for row in sample.chunks_exact(c) {
@@ -117,12 +118,21 @@ fn group_norm_mish(op: &GroupNormMish, sample: &[f32], dst: &mut [f32], c: usize
             *v += lane_sum(part, |x| (x - m) * (x - m));
         }
     }
+    var.iter_mut().for_each(|v| *v /= n);
+    (mean, var)
+}
+
+/// GroupNorm then Mish of one sample `(L, C)` into `dst`.
+#[inline(always)]
+fn group_norm_mish(op: &GroupNormMish, sample: &[f32], dst: &mut [f32], c: usize) {
+    let cg = c / op.groups;
+    let (mean, var) = group_moments(sample, c, op.groups);
     // y = x·scale + shift per channel, with the group's statistics folded in.
     let mut scale = vec![0f32; c];
     let mut shift = vec![0f32; c];
     for ch in 0..c {
         let g = ch / cg;
-        scale[ch] = op.weight[ch] / (var[g] / n + 1e-5).sqrt();
+        scale[ch] = op.weight[ch] / (var[g] + 1e-5).sqrt();
         shift[ch] = op.bias[ch] - mean[g] * scale[ch];
     }
     for (drow, row) in dst.chunks_exact_mut(c).zip(sample.chunks_exact(c)) {

@@ -7,6 +7,7 @@
 //! pass forward and two backward, over channels-last `(B, L, C)` f32.
 //! `tests` hold them to the primitive path (values and gradients) and to finite differences.
 
+use super::inference_ops::group_moments;
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, bail};
 
 /// GroupNorm's ε (PyTorch's default, as in the primitive [`super::conv1d::GroupNorm`]).
@@ -41,26 +42,12 @@ fn mish_and_slope(z: f32) -> (f32, f32) {
     (z * t, t + 4.0 * z * u * (u + 1.0) / (d * d))
 }
 
-/// Per group of one sample `(L, C)`: (mean, 1/√(var + ε)), two passes as the primitive path.
+/// Per group of one sample `(L, C)`: (mean, 1/√(var + ε)).
 fn group_stats(sample: &[f32], c: usize, groups: usize) -> Vec<(f32, f32)> {
-    let cg = c / groups;
-    let n = (sample.len() / c * cg) as f32;
-    let mut mean = vec![0f32; groups];
-    for row in sample.chunks_exact(c) {
-        for (m, part) in mean.iter_mut().zip(row.chunks_exact(cg)) {
-            *m += part.iter().sum::<f32>();
-        }
-    }
-    mean.iter_mut().for_each(|m| *m /= n);
-    let mut var = vec![0f32; groups];
-    for row in sample.chunks_exact(c) {
-        for ((v, part), &m) in var.iter_mut().zip(row.chunks_exact(cg)).zip(&mean) {
-            *v += part.iter().map(|x| (x - m) * (x - m)).sum::<f32>();
-        }
-    }
+    let (mean, var) = group_moments(sample, c, groups);
     mean.into_iter()
         .zip(var)
-        .map(|(m, v)| (m, 1.0 / (v / n + EPS).sqrt()))
+        .map(|(m, v)| (m, 1.0 / (v + EPS).sqrt()))
         .collect()
 }
 
