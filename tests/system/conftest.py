@@ -93,10 +93,12 @@ def tiny_config(tmp_path_factory) -> pathlib.Path:
 
 
 @contextlib.contextmanager
-def serving(binary: pathlib.Path, checkpoint: pathlib.Path, workdir: pathlib.Path):
-    """``skilldiffuser serve`` on a free loopback port until SERVING; yields (address, process) and
-    stops it with SIGTERM, failing the test unless it exits 0. The log is ``workdir/serve.log``."""
-    address = f"127.0.0.1:{free_port()}"
+def serving(binary: pathlib.Path, checkpoint: pathlib.Path, workdir: pathlib.Path,
+            address: str | None = None):
+    """``skilldiffuser serve`` on ``address`` (default: a free loopback port) until SERVING; yields
+    (address, process) and stops it with SIGTERM, failing the test unless it exits 0. The log is
+    ``workdir/serve.log``."""
+    address = address or f"127.0.0.1:{free_port()}"
     log_path = workdir / "serve.log"
     log = log_path.open("w")
     proc = subprocess.Popen([str(binary), "serve", "--checkpoint", str(checkpoint), "--addr", address,

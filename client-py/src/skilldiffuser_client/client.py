@@ -15,6 +15,10 @@ from ._pb import policy_pb2 as pb
 from ._pb import policy_pb2_grpc as rpc
 
 _HEALTH_SERVING = 1
+#: Metadata header carrying the episode id on every call of an episode, so that a gRPC-aware
+#: proxy can route all of an episode's unary calls to the replica that holds it
+#: (deploy/k8s/envoy-config.yaml hashes it).
+EPISODE_HEADER = "skilldiffuser-episode"
 _TIMINGS = ("queue_ns", "encode_ns", "skill_ns", "denoise_ns", "inverse_ns", "total_ns")
 
 
@@ -90,17 +94,25 @@ class Episode:
         self.stream = stream
         self._first = True
         self._closed = False
+        #: Times the episode was started again because its server no longer held it.
+        self.restarts = 0
+        # Chosen here, not by the server, so that even StartEpisode carries the routing header.
+        self.episode_id = episode_id or f"py-{uuid.uuid4().hex}"
+        self._metadata = ((EPISODE_HEADER, self.episode_id),)
+        self.seed = seed
         if stream:
-            self.episode_id = episode_id or f"py-{uuid.uuid4().hex}"
-            self.seed = seed
             self._requests: queue.Queue = queue.Queue()
-            self._replies = client._stub.PlanStream(iter(self._requests.get, None))
+            self._replies = client._stub.PlanStream(iter(self._requests.get, None),
+                                                    metadata=self._metadata)
         else:
-            req = pb.StartEpisodeRequest(episode_id=episode_id, instruction=instruction)
-            if seed is not None:
-                req.seed = seed
-            r = client._stub.StartEpisode(req, timeout=client.timeout)
-            self.episode_id, self.seed = r.episode_id, r.seed
+            self._start()
+
+    def _start(self) -> None:
+        req = pb.StartEpisodeRequest(episode_id=self.episode_id, instruction=self.instruction)
+        if self.seed is not None:
+            req.seed = self.seed
+        r = self._client._stub.StartEpisode(req, timeout=self._client.timeout, metadata=self._metadata)
+        self.seed = r.seed
 
     def plan(self, observation: np.ndarray, *, force_replan: bool = False,
              ddim_steps: int | None = None, instruction: str | None = None) -> PlanResult:
@@ -117,7 +129,7 @@ class Episode:
         if instruction is not None and instruction != self.instruction:
             req.instruction = self.instruction = instruction
         if not self.stream:
-            return _result(self._client._stub.Plan(req, timeout=self._client.timeout))
+            return self._unary_plan(req)
         if self._first:
             req.instruction = self.instruction
             if self.seed is not None:
@@ -125,6 +137,20 @@ class Episode:
             self._first = False
         self._requests.put(req)
         return _result(next(self._replies))
+
+    def _unary_plan(self, req: pb.PlanRequest) -> PlanResult:
+        try:
+            return _result(self._client._stub.Plan(req, timeout=self._client.timeout,
+                                                   metadata=self._metadata))
+        except grpc.RpcError as e:
+            if e.code() != grpc.StatusCode.NOT_FOUND or not self._client.restart_lost_episodes:
+                raise
+        # The server no longer holds the episode (its replica went away, or it idled out): start
+        # it again under the same id, instruction and seed; its history starts afresh at step 0.
+        self._start()
+        self.restarts += 1
+        return _result(self._client._stub.Plan(req, timeout=self._client.timeout,
+                                               metadata=self._metadata))
 
     def close(self) -> None:
         """Ends the episode on the server; closing again does nothing.
@@ -145,7 +171,7 @@ class Episode:
         else:
             try:
                 self._client._stub.EndEpisode(pb.EndEpisodeRequest(episode_id=self.episode_id),
-                                              timeout=self._client.timeout)
+                                              timeout=self._client.timeout, metadata=self._metadata)
             except grpc.RpcError as e:
                 if e.code() != grpc.StatusCode.NOT_FOUND:
                     raise
@@ -165,9 +191,13 @@ class PolicyClient:
     ...     result = ep.plan(obs)
     """
 
-    def __init__(self, address: str = "127.0.0.1:50051", timeout: float | None = 120.0):
+    def __init__(self, address: str = "127.0.0.1:50051", timeout: float | None = 120.0, *,
+                 restart_lost_episodes: bool = False):
         self.address = address
         self.timeout = timeout
+        #: On NOT_FOUND for a unary Plan, start the episode again and retry once (behind a proxy,
+        #: when the replica holding it went away) instead of raising.
+        self.restart_lost_episodes = restart_lost_episodes
         self._channel = grpc.insecure_channel(address,
                                               options=[("grpc.max_receive_message_length", 64 << 20)])
         self._stub = rpc.PolicyStub(self._channel)
