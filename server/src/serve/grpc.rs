@@ -93,7 +93,7 @@ impl PolicyService {
         self.info()?;
         let text = convert::instruction(&req.instruction, &self.limits, "instruction")?;
         let id = if req.episode_id.is_empty() {
-            new_id()
+            new_id()?
         } else {
             convert::episode_id(&req.episode_id)?
         };
@@ -191,16 +191,26 @@ fn rpc_span(rpc: &'static str, episode: &str) -> tracing::Span {
     tracing::info_span!("rpc", rpc, episode, step = tracing::field::Empty)
 }
 
+/// A seed from the OS random source (time-based if it fails: a seed need not be secret).
 fn random_seed() -> u64 {
-    let t = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .unwrap_or_default();
-    let mut r = crate::policy::rng::Rng::new(t.as_nanos() as u64 ^ u64::from(std::process::id()));
-    r.next_u64()
+    getrandom::u64().unwrap_or_else(|_| {
+        let t = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .unwrap_or_default();
+        let mut r =
+            crate::policy::rng::Rng::new(t.as_nanos() as u64 ^ u64::from(std::process::id()));
+        r.next_u64()
+    })
 }
 
-fn new_id() -> String {
-    format!("ep-{:016x}", random_seed())
+/// An unguessable episode id: 128 bits from the OS random source (`ep-` and 32 hex digits).
+/// Ids are how calls name episodes, so one that could be guessed from the time or from other ids
+/// would let a caller step or end episodes that are not its own wherever ownership is off.
+fn new_id() -> Result<String, ServeError> {
+    let mut bytes = [0u8; 16];
+    getrandom::fill(&mut bytes)
+        .map_err(|e| ServeError::Internal(format!("the OS random source failed: {e}")))?;
+    Ok(format!("ep-{:032x}", u128::from_be_bytes(bytes)))
 }
 
 type PlanStreamOut = Pin<Box<dyn Stream<Item = Result<pb::PlanResponse, Status>> + Send + 'static>>;
