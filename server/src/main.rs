@@ -20,7 +20,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Serve a checkpoint over gRPC (health, reflection, Prometheus metrics).
-    Serve(ServeArgs),
+    Serve(Box<ServeArgs>),
     /// Train a model on a dataset written by `skilldiffuser-collect` (see docs/dataset.md).
     Train(TrainArgs),
     /// Time one replan for the default and the paper's network (random weights).
@@ -76,6 +76,55 @@ struct HealthArgs {
     /// Seconds to wait for an answer.
     #[arg(long, default_value_t = 3.0)]
     timeout_secs: f64,
+    /// Speak TLS, trusting the server certificate's CA (PEM).
+    #[arg(long, env = "SKILLDIFFUSER_TLS_CA", value_name = "FILE")]
+    tls_ca: Option<PathBuf>,
+    /// The name the server certificate must carry (default: the host of --addr).
+    #[arg(long, env = "SKILLDIFFUSER_TLS_DOMAIN", requires = "tls_ca")]
+    tls_domain: Option<String>,
+    /// Client certificate (PEM), for a server that requires one (--tls-client-ca).
+    #[arg(long, env = "SKILLDIFFUSER_TLS_CLIENT_CERT", value_name = "FILE",
+          requires_all = ["tls_ca", "tls_client_key"])]
+    tls_client_cert: Option<PathBuf>,
+    /// The client certificate's private key (PEM).
+    #[arg(
+        long,
+        env = "SKILLDIFFUSER_TLS_CLIENT_KEY",
+        value_name = "FILE",
+        requires = "tls_client_cert"
+    )]
+    tls_client_key: Option<PathBuf>,
+    /// API key, for a server started with --auth-health (the first, if the variable holds the
+    /// server's comma-separated list).
+    #[arg(
+        long,
+        env = "SKILLDIFFUSER_API_KEY",
+        value_delimiter = ',',
+        value_name = "KEY",
+        hide_env_values = true
+    )]
+    api_key: Vec<String>,
+}
+
+impl HealthArgs {
+    /// The endpoint for --addr, with TLS if --tls-ca is given.
+    fn endpoint(&self) -> anyhow::Result<tonic::transport::Endpoint> {
+        use tonic::transport::{Certificate, ClientTlsConfig, Endpoint, Identity};
+        let read = |p: &PathBuf| {
+            std::fs::read(p).map_err(|e| anyhow::anyhow!("reading {}: {e}", p.display()))
+        };
+        let Some(ca) = &self.tls_ca else {
+            return Ok(Endpoint::from_shared(format!("http://{}", self.addr))?);
+        };
+        let mut tls = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(read(ca)?));
+        if let Some(name) = &self.tls_domain {
+            tls = tls.domain_name(name);
+        }
+        if let (Some(cert), Some(key)) = (&self.tls_client_cert, &self.tls_client_key) {
+            tls = tls.identity(Identity::from_pem(read(cert)?, read(key)?));
+        }
+        Ok(Endpoint::from_shared(format!("https://{}", self.addr))?.tls_config(tls)?)
+    }
 }
 
 fn health(a: HealthArgs) -> anyhow::Result<()> {
@@ -87,21 +136,20 @@ fn health(a: HealthArgs) -> anyhow::Result<()> {
         .build()?;
     rt.block_on(async {
         let timeout = std::time::Duration::from_secs_f64(a.timeout_secs);
-        let ch = tonic::transport::Endpoint::from_shared(format!("http://{}", a.addr))?
-            .connect_timeout(timeout)
-            .timeout(timeout);
+        let ch = a.endpoint()?.connect_timeout(timeout).timeout(timeout);
         let mut c = HealthClient::new(
             ch.connect()
                 .await
-                .map_err(|e| anyhow::anyhow!("{}: {e}", a.addr))?,
+                .map_err(|e| anyhow::anyhow!("{}: {e:?}", a.addr))?,
         );
-        let s = c
-            .check(HealthCheckRequest {
-                service: String::new(),
-            })
-            .await?
-            .into_inner()
-            .status;
+        let mut req = tonic::Request::new(HealthCheckRequest {
+            service: String::new(),
+        });
+        if let Some(key) = a.api_key.first() {
+            req.metadata_mut()
+                .insert("authorization", format!("Bearer {key}").parse()?);
+        }
+        let s = c.check(req).await?.into_inner().status;
         anyhow::ensure!(
             s == ServingStatus::Serving as i32,
             "{} is {:?}",
@@ -214,7 +262,7 @@ fn serve(a: ServeArgs) -> anyhow::Result<()> {
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Serve(a) => serve(a),
+        Command::Serve(a) => serve(*a),
         Command::Train(a) => {
             skilldiffuser::keep_freed_memory();
             let job = TrainJob {

@@ -120,8 +120,7 @@ async fn a_stream_ends_with_the_status_of_a_message_it_cannot_read() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_call_past_its_deadline_gets_deadline_exceeded() {
     let server = Server::start(|_| {}).await;
-    let mut c = server.client().await;
-    start_episode(&mut c, "d", common::LEFT, 1).await;
+    server.client().await; // ready
     // The request is held open without its message, so the call cannot finish before its 1 ms
     // deadline, every time; this client does not enforce the deadline, so the status seen is
     // the server's.
@@ -129,11 +128,17 @@ async fn a_call_past_its_deadline_gets_deadline_exceeded() {
         let r = raw::call(&server.addr, PLAN, vec![], Some("1m"), true).await;
         assert_eq!(r.status.code(), Code::DeadlineExceeded, "{:?}", r.status);
     }
-    // A deadline that leaves time is no obstacle.
+    // A deadline that leaves time is no obstacle. (A start: each raw call is a connection of
+    // its own, and an episode belongs to the connection that started it.)
+    let start = pb::StartEpisodeRequest {
+        episode_id: "d".into(),
+        instruction: common::LEFT.into(),
+        seed: Some(1),
+    };
     let ok = raw::call(
         &server.addr,
-        PLAN,
-        frame(&step("d", 0.0).encode_to_vec()),
+        START,
+        frame(&start.encode_to_vec()),
         Some("10S"),
         false,
     )

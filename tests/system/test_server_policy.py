@@ -30,7 +30,10 @@ def readme_gym_example() -> str:
 
 
 def ended(client: PolicyClient, episode_id: str) -> bool:
-    """Whether the server has no episode ``episode_id`` (a Plan on it answers NOT_FOUND)."""
+    """Whether the server has no episode ``episode_id`` (a Plan on it answers NOT_FOUND).
+
+    ``client`` must be the connection that started the episode: to any other, an episode is
+    NOT_FOUND whether it ended or not (it belongs to the connection that started it)."""
     obs = observation_message(np.zeros(39, np.float32))
     try:
         client._stub.Plan(pb.PlanRequest(episode_id=episode_id, observation=obs), timeout=30)
@@ -39,13 +42,19 @@ def ended(client: PolicyClient, episode_id: str) -> bool:
     return False
 
 
-def test_readme_gym_loop(served, client):
+def test_readme_gym_loop(served, client, monkeypatch):
     code = readme_gym_example()
     assert README_ADDRESS in code
     ns: dict = {}
     out = io.StringIO()
+    # The example's policy makes its own connection and closes it at the end of its with block;
+    # whether the block ended the episode can only be asked through that connection, so closing
+    # is put off until the test has asked.
+    unclosed: list[PolicyClient] = []
+    monkeypatch.setattr(PolicyClient, "close", lambda self: unclosed.append(self))
     with contextlib.redirect_stdout(out):
         exec(compile(code.replace(README_ADDRESS, served.address), str(README), "exec"), ns)
+    monkeypatch.undo()
     lines = out.getvalue().splitlines()
     assert [line.split(":")[0] for line in lines] == ["seed 0", "seed 1"], lines
     assert ns["terminated"] or ns["truncated"]
@@ -54,7 +63,9 @@ def test_readme_gym_loop(served, client):
     assert set(plan) == {"skill", "replanned", "planned_latents", "step", "seed", "timing_ns", "episode_id"}
     assert 0 <= plan["skill"] < client.info().num_skills and plan["planned_latents"].ndim == 2
     assert plan["seed"] == 1  # the seed given to reset()
-    assert policy.episode_id is None and ended(client, plan["episode_id"])  # the with block ended it
+    assert unclosed == [policy.client]
+    assert policy.episode_id is None and ended(policy.client, plan["episode_id"])  # the with block ended it
+    policy.client.close()
 
 
 def test_lifecycle(served, client):

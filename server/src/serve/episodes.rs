@@ -9,8 +9,14 @@
 //! whose result belongs to an episode that no longer exists, fails to commit (`ABORTED`). Each
 //! start of an id is a new *generation*, so a step checked out of the old episode can never
 //! write into the new one, nor a stream end an episode that was restarted under it.
+//!
+//! Episodes are kept by [`EpisodeKey`]: the id *and* its owner. A caller only ever names its own
+//! episodes; another owner's episode under the same id is simply a different key, so naming it
+//! finds nothing (NOT_FOUND, the same message as for an id nobody uses), starting it starts an
+//! episode of the caller's own, and nothing a caller does can reach or reveal another's.
 
 use super::error::ServeError;
+use super::owner::Owner;
 use crate::policy::EpisodeState;
 use crate::policy::language::InstructionEmbedding;
 use std::collections::{HashMap, HashSet, VecDeque};
@@ -20,6 +26,25 @@ use tokio::time::Instant;
 
 /// How many evicted ids are remembered, to say "evicted" instead of "not found".
 const EVICTED_MEMORY: usize = 16_384;
+
+/// An episode's name in the store: who owns it and the id it was started under.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct EpisodeKey {
+    /// Whose it is.
+    pub owner: Owner,
+    /// The id the client chose (or the server generated).
+    pub id: String,
+}
+
+impl EpisodeKey {
+    /// `owner`'s episode `id`.
+    pub fn new(owner: Owner, id: impl Into<String>) -> Self {
+        Self {
+            owner,
+            id: id.into(),
+        }
+    }
+}
 
 struct Entry {
     /// `None` while a step has it checked out.
@@ -35,22 +60,32 @@ struct Entry {
 
 #[derive(Default)]
 struct Inner {
-    live: HashMap<String, Entry>,
-    evicted: HashSet<String>,
-    evicted_order: VecDeque<String>,
+    live: HashMap<EpisodeKey, Entry>,
+    evicted: HashSet<EpisodeKey>,
+    evicted_order: VecDeque<EpisodeKey>,
     next_generation: u64,
 }
 
 impl Inner {
-    fn evict(&mut self, id: &str) {
-        self.live.remove(id);
-        if self.evicted.insert(id.to_owned()) {
-            self.evicted_order.push_back(id.to_owned());
+    fn evict(&mut self, key: &EpisodeKey) {
+        self.live.remove(key);
+        if self.evicted.insert(key.clone()) {
+            self.evicted_order.push_back(key.clone());
         }
         while self.evicted_order.len() > EVICTED_MEMORY {
             if let Some(old) = self.evicted_order.pop_front() {
                 self.evicted.remove(&old);
             }
+        }
+    }
+
+    /// Why `key` is not live: evicted, or never started (by this owner: another owner's episode
+    /// under the same id is a different key, so it reads exactly as an id nobody uses).
+    fn missing(&self, key: &EpisodeKey, ttl: Duration) -> ServeError {
+        if self.evicted.contains(key) {
+            ServeError::EvictedEpisode(key.id.clone(), ttl)
+        } else {
+            ServeError::UnknownEpisode(key.id.clone())
         }
     }
 }
@@ -75,7 +110,7 @@ pub enum IfLive {
 /// A checked-out episode: its state is lent to one step.
 pub struct Checkout {
     store: Arc<EpisodeStore>,
-    id: String,
+    key: EpisodeKey,
     /// The generation it was checked out of (see [`EpisodeStore::start`]).
     pub generation: u64,
     /// The state before the step.
@@ -118,11 +153,11 @@ impl EpisodeStore {
         self.len() == 0
     }
 
-    /// Starts `id` afresh, or refuses if it is live and `if_live` says so; returns the new
+    /// Starts `key` afresh, or refuses if it is live and `if_live` says so; returns the new
     /// episode's generation. A step in flight on the old episode will fail to commit.
     pub fn start(
         &self,
-        id: &str,
+        key: &EpisodeKey,
         instruction: String,
         embedding: Arc<InstructionEmbedding>,
         seed: u64,
@@ -130,14 +165,14 @@ impl EpisodeStore {
     ) -> Result<u64, ServeError> {
         self.sweep();
         let mut inner = self.lock();
-        let live = inner.live.contains_key(id);
+        let live = inner.live.contains_key(key);
         if live && if_live == IfLive::Refuse {
-            return Err(ServeError::EpisodeExists(id.into()));
+            return Err(ServeError::EpisodeExists(key.id.clone()));
         }
         if !live && inner.live.len() >= self.max {
             return Err(ServeError::TooManyEpisodes(self.max));
         }
-        inner.evicted.remove(id);
+        inner.evicted.remove(key);
         inner.next_generation += 1;
         let generation = inner.next_generation;
         let entry = Entry {
@@ -148,65 +183,58 @@ impl EpisodeStore {
             embedding,
             last_used: Instant::now(),
         };
-        inner.live.insert(id.to_owned(), entry);
+        inner.live.insert(key.clone(), entry);
         Ok(generation)
     }
 
-    /// Ends `id`, returning how many steps it committed (a step in flight does not count: it
+    /// Ends `key`, returning how many steps it committed (a step in flight does not count: it
     /// will fail to commit).
-    pub fn end(&self, id: &str) -> Result<u64, ServeError> {
+    pub fn end(&self, key: &EpisodeKey) -> Result<u64, ServeError> {
         let mut inner = self.lock();
-        match inner.live.remove(id) {
+        match inner.live.remove(key) {
             Some(e) => Ok(e.steps),
-            None if inner.evicted.contains(id) => {
-                Err(ServeError::EvictedEpisode(id.into(), self.ttl))
-            }
-            None => Err(ServeError::UnknownEpisode(id.into())),
+            None => Err(inner.missing(key, self.ttl)),
         }
     }
 
-    /// Ends `id` if it is still the episode of `generation` (a stream ending its own episode,
+    /// Ends `key` if it is still the episode of `generation` (a stream ending its own episode,
     /// which may have been restarted or ended by someone else meanwhile).
-    pub fn end_generation(&self, id: &str, generation: u64) {
+    pub fn end_generation(&self, key: &EpisodeKey, generation: u64) {
         let mut inner = self.lock();
         if inner
             .live
-            .get(id)
+            .get(key)
             .is_some_and(|e| e.generation == generation)
         {
-            inner.live.remove(id);
+            inner.live.remove(key);
         }
     }
 
-    /// Lends `id`'s state to one step. Only this episode's expiry is checked here (the step path
+    /// Lends `key`'s state to one step. Only this episode's expiry is checked here (the step path
     /// stays O(1)); the background sweeper evicts the others.
-    pub fn checkout(self: &Arc<Self>, id: &str) -> Result<Checkout, ServeError> {
+    pub fn checkout(self: &Arc<Self>, key: &EpisodeKey) -> Result<Checkout, ServeError> {
         let mut inner = self.lock();
         let expired = inner
             .live
-            .get(id)
+            .get(key)
             .is_some_and(|e| e.state.is_some() && e.last_used.elapsed() > self.ttl);
         if expired {
-            inner.evict(id);
+            inner.evict(key);
             drop(inner);
             (self.on_evict)(1);
-            return Err(ServeError::EvictedEpisode(id.into(), self.ttl));
+            return Err(ServeError::EvictedEpisode(key.id.clone(), self.ttl));
         }
-        let Some(e) = inner.live.get_mut(id) else {
-            return Err(if inner.evicted.contains(id) {
-                ServeError::EvictedEpisode(id.into(), self.ttl)
-            } else {
-                ServeError::UnknownEpisode(id.into())
-            });
+        let Some(e) = inner.live.get_mut(key) else {
+            return Err(inner.missing(key, self.ttl));
         };
         let state = e
             .state
             .take()
-            .ok_or_else(|| ServeError::EpisodeBusy(id.into()))?;
+            .ok_or_else(|| ServeError::EpisodeBusy(key.id.clone()))?;
         e.last_used = Instant::now();
         Ok(Checkout {
             store: self.clone(),
-            id: id.to_owned(),
+            key: key.clone(),
             generation: e.generation,
             state: Some(state),
             instruction: e.instruction.clone(),
@@ -218,14 +246,14 @@ impl EpisodeStore {
     pub fn sweep(&self) -> usize {
         let now = Instant::now();
         let mut inner = self.lock();
-        let expired: Vec<String> = inner
+        let expired: Vec<EpisodeKey> = inner
             .live
             .iter()
             .filter(|(_, e)| e.state.is_some() && now.duration_since(e.last_used) > self.ttl)
             .map(|(k, _)| k.clone())
             .collect();
-        for id in &expired {
-            inner.evict(id);
+        for key in &expired {
+            inner.evict(key);
         }
         drop(inner);
         if !expired.is_empty() {
@@ -245,10 +273,11 @@ impl Checkout {
     ) -> Result<(), ServeError> {
         self.state = None;
         let mut inner = self.store.lock();
-        let e = match inner.live.get_mut(&self.id) {
+        let id = &self.key.id;
+        let e = match inner.live.get_mut(&self.key) {
             Some(e) if e.generation == self.generation => e,
-            Some(_) => return Err(ServeError::EpisodeSuperseded(self.id.clone(), "restarted")),
-            None => return Err(ServeError::EpisodeSuperseded(self.id.clone(), "ended")),
+            Some(_) => return Err(ServeError::EpisodeSuperseded(id.clone(), "restarted")),
+            None => return Err(ServeError::EpisodeSuperseded(id.clone(), "ended")),
         };
         e.steps = state.step;
         e.state = Some(state);
@@ -266,7 +295,7 @@ impl Drop for Checkout {
     fn drop(&mut self) {
         if let Some(old) = self.state.take() {
             let mut inner = self.store.lock();
-            if let Some(e) = inner.live.get_mut(&self.id)
+            if let Some(e) = inner.live.get_mut(&self.key)
                 && e.generation == self.generation
             {
                 e.state = Some(old);

@@ -5,9 +5,10 @@ use super::Limits;
 use super::backend::{Backend, ModelInfo, PlanJob, Readiness};
 use super::batcher::{Batcher, Queued};
 use super::convert;
-use super::episodes::{EpisodeStore, IfLive};
+use super::episodes::{EpisodeKey, EpisodeStore, IfLive};
 use super::error::ServeError;
 use super::metrics::Metrics;
+use super::owner::Owner;
 use super::pb;
 use crate::policy::StepInput;
 use crate::policy::language::InstructionEmbedding;
@@ -84,9 +85,10 @@ impl PolicyService {
         Ok(emb)
     }
 
-    /// Starts an episode; returns it with its generation (what a stream owns).
+    /// Starts an episode of `owner`'s; returns it with its generation (what a stream owns).
     async fn start(
         &self,
+        owner: Owner,
         req: pb::StartEpisodeRequest,
         if_live: IfLive,
     ) -> Result<(pb::StartEpisodeResponse, u64), ServeError> {
@@ -99,18 +101,20 @@ impl PolicyService {
         };
         let seed = req.seed.unwrap_or_else(random_seed);
         let emb = self.encode(&text).await?;
-        let generation = self.episodes.start(&id, text, emb, seed, if_live)?;
+        let key = EpisodeKey::new(owner, id);
+        let generation = self.episodes.start(&key, text, emb, seed, if_live)?;
         let resp = pb::StartEpisodeResponse {
-            episode_id: id,
+            episode_id: key.id,
             seed,
         };
         Ok((resp, generation))
     }
 
-    /// One step of episode `req.episode_id`; a stream passes the generation it started (`own`),
-    /// so that it never steps an episode someone else restarted under its id.
+    /// One step of `owner`'s episode `req.episode_id`; a stream passes the generation it started
+    /// (`own`), so that it never steps an episode someone else restarted under its id.
     async fn step(
         &self,
+        owner: Owner,
         req: pb::PlanRequest,
         own: Option<u64>,
         started: Instant,
@@ -125,7 +129,9 @@ impl PolicyService {
             info.model.diffusion.schedule.timesteps,
         )?
         .unwrap_or(info.model.diffusion.sampler);
-        let co = self.episodes.checkout(&id)?;
+        let co = self
+            .episodes
+            .checkout(&EpisodeKey::new(owner, id.clone()))?;
         if own.is_some_and(|g| g != co.generation) {
             return Err(ServeError::EpisodeSuperseded(id, "restarted"));
         }
@@ -233,10 +239,11 @@ impl pb::policy_server::Policy for PolicyService {
         req: Request<pb::StartEpisodeRequest>,
     ) -> Result<Response<pb::StartEpisodeResponse>, Status> {
         let start = Instant::now();
+        let owner = Owner::of_request(&req);
         let req = req.into_inner();
         let span = rpc_span("StartEpisode", &req.episode_id);
         let r = self
-            .start(req, IfLive::Restart)
+            .start(owner, req, IfLive::Restart)
             .instrument(span)
             .await
             .map(|(resp, _)| resp);
@@ -248,8 +255,9 @@ impl pb::policy_server::Policy for PolicyService {
         req: Request<pb::EndEpisodeRequest>,
     ) -> Result<Response<pb::EndEpisodeResponse>, Status> {
         let start = Instant::now();
+        let owner = Owner::of_request(&req);
         let r = convert::episode_id(&req.into_inner().episode_id)
-            .and_then(|id| self.episodes.end(&id))
+            .and_then(|id| self.episodes.end(&EpisodeKey::new(owner, id)))
             .map(|steps| pb::EndEpisodeResponse { steps });
         self.finish("EndEpisode", start, r)
     }
@@ -259,9 +267,10 @@ impl pb::policy_server::Policy for PolicyService {
         req: Request<pb::PlanRequest>,
     ) -> Result<Response<pb::PlanResponse>, Status> {
         let start = Instant::now();
+        let owner = Owner::of_request(&req);
         let req = req.into_inner();
         let span = rpc_span("Plan", &req.episode_id);
-        let r = self.step(req, None, start).instrument(span).await;
+        let r = self.step(owner, req, None, start).instrument(span).await;
         self.finish("Plan", start, r)
     }
 
@@ -272,7 +281,8 @@ impl pb::policy_server::Policy for PolicyService {
         req: Request<Streaming<pb::PlanRequest>>,
     ) -> Result<Response<PlanStreamOut>, Status> {
         let (tx, rx) = tokio::sync::mpsc::channel(4);
-        tokio::spawn(self.clone().run_stream(req.into_inner(), tx));
+        let owner = Owner::of_request(&req);
+        tokio::spawn(self.clone().run_stream(owner, req.into_inner(), tx));
         Ok(Response::new(Box::pin(
             tokio_stream::wrappers::ReceiverStream::new(rx),
         )))
@@ -286,13 +296,14 @@ impl PolicyService {
     /// One task per stream: requests are taken in order and each reply is sent before the next
     /// request is read, so replies come back in order. The first failure, of a step or of a
     /// message that cannot be read, is the stream's final status (gRPC ends a stream with its
-    /// first error), so the task stops there. The episode lives as long as the stream.
-    async fn run_stream(self, mut inbound: Streaming<pb::PlanRequest>, tx: Replies) {
-        let mut own: Option<(String, u64)> = None;
+    /// first error), so the task stops there. The episode lives as long as the stream, and is
+    /// `owner`'s, as a unary call's would be.
+    async fn run_stream(self, owner: Owner, mut inbound: Streaming<pb::PlanRequest>, tx: Replies) {
+        let mut own: Option<(EpisodeKey, u64)> = None;
         while let Some(msg) = inbound.next().await {
             let start = Instant::now();
             let r = match msg {
-                Ok(msg) => self.stream_step(msg, &mut own, start).await,
+                Ok(msg) => self.stream_step(&owner, msg, &mut own, start).await,
                 Err(status) => Err(ServeError::Request(super::call::request_status(status))),
             };
             let failed = r.is_err();
@@ -303,8 +314,8 @@ impl PolicyService {
                 break;
             }
         }
-        if let Some((id, generation)) = own {
-            self.episodes.end_generation(&id, generation);
+        if let Some((key, generation)) = own {
+            self.episodes.end_generation(&key, generation);
             self.metrics.active_episodes.set(self.episodes.len() as i64);
         }
     }
@@ -313,13 +324,14 @@ impl PolicyService {
     /// live: a stream must not restart, nor at its end delete, an episode it did not start).
     async fn stream_step(
         &self,
+        owner: &Owner,
         mut msg: pb::PlanRequest,
-        own: &mut Option<(String, u64)>,
+        own: &mut Option<(EpisodeKey, u64)>,
         start: Instant,
     ) -> Result<pb::PlanResponse, ServeError> {
         let generation = match own {
-            Some((id, generation)) => {
-                msg.episode_id = id.clone();
+            Some((key, generation)) => {
+                msg.episode_id = key.id.clone();
                 *generation
             }
             None => {
@@ -329,17 +341,20 @@ impl PolicyService {
                     seed: msg.seed,
                 };
                 let (started, generation) = self
-                    .start(req, IfLive::Refuse)
+                    .start(owner.clone(), req, IfLive::Refuse)
                     .instrument(rpc_span("PlanStream", &msg.episode_id))
                     .await?;
                 msg.episode_id = started.episode_id.clone();
                 msg.seed = None;
-                *own = Some((started.episode_id, generation));
+                *own = Some((
+                    EpisodeKey::new(owner.clone(), started.episode_id),
+                    generation,
+                ));
                 generation
             }
         };
         let span = rpc_span("PlanStream", &msg.episode_id);
-        self.step(msg, Some(generation), start)
+        self.step(owner.clone(), msg, Some(generation), start)
             .instrument(span)
             .await
     }

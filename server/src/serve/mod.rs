@@ -6,6 +6,7 @@
 //! plan has succeeded. On shutdown the server stops accepting, finishes in-flight steps, and
 //! returns.
 
+pub mod auth;
 pub mod backend;
 pub mod batcher;
 pub mod call;
@@ -14,7 +15,9 @@ pub mod episodes;
 pub mod error;
 pub mod grpc;
 pub mod metrics;
+pub mod owner;
 pub mod pb;
+pub mod tls;
 
 use crate::policy::packed::WeightPrecision;
 use backend::{Backend, BackendConfig};
@@ -91,6 +94,12 @@ pub struct ServeConfig {
     #[arg(long, env = "SKILLDIFFUSER_INSTRUCTION_CACHE_BYTES",
           default_value_t = crate::policy::language::DEFAULT_CACHE_BYTES)]
     pub instruction_cache_bytes: usize,
+    /// API keys, and who owns an episode.
+    #[command(flatten)]
+    pub auth: auth::AuthConfig,
+    /// TLS (and mTLS) on the gRPC port.
+    #[command(flatten)]
+    pub tls: tls::TlsConfig,
     /// Seconds in-flight requests and open streams get after SIGTERM/ctrl-c.
     #[arg(long = "shutdown-grace-secs", env = "SKILLDIFFUSER_SHUTDOWN_GRACE_SECS",
           default_value = "10", value_parser = parse_secs, value_name = "SECS")]
@@ -133,6 +142,9 @@ pub async fn serve(
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     let metrics = metrics::Metrics::new();
+    // Access settings are checked before the model loads: a bad keys file or certificate is
+    // a configuration error, reported at once.
+    let access = access(&cfg, metrics.errors.clone())?;
     let (reporter, health) = tonic_health::server::health_reporter();
     report(&reporter, tonic_health::ServingStatus::NotServing).await;
 
@@ -162,7 +174,7 @@ pub async fn serve(
     let load = spawn_health(ready, reporter, stop_tx.clone());
 
     tracing::info!(addr = %listener.local_addr()?, "listening");
-    let server = router(health, service, limits, metrics.errors.clone())?
+    let server = router(health, service, limits, access)?
         .serve_with_incoming_shutdown(incoming(listener), stop());
     // Graceful shutdown waits for every open stream; a client that keeps a stream open (a
     // health watch, an idle PlanStream) gets `shutdown_grace`, then is cut off.
@@ -279,17 +291,42 @@ async fn report(
     reporter.set_service_status("", status).await;
 }
 
-/// The router's services, each behind the call layer.
-type Router =
-    tonic::transport::server::Router<tower_layer::Stack<call::CallLayer, tower_layer::Identity>>;
+/// The router's services, each behind the call layer and, inside it, the auth layer.
+type Router = tonic::transport::server::Router<
+    tower_layer::Stack<auth::AuthLayer, tower_layer::Stack<call::CallLayer, tower_layer::Identity>>,
+>;
 
-/// Health, reflection and the policy service on one router; the call layer counts the
-/// failures it answers in `errors`.
+/// Who may connect and call: the layers around every call (both count the failures they
+/// answer in `errors`) and the server's TLS settings.
+struct Access {
+    call: call::CallLayer,
+    auth: auth::AuthLayer,
+    tls: Option<tonic::transport::ServerTlsConfig>,
+}
+
+fn access(cfg: &ServeConfig, errors: prometheus::IntCounterVec) -> anyhow::Result<Access> {
+    let auth = auth::AuthLayer::new(&cfg.auth, errors.clone())?;
+    let tls = cfg.tls.server_config()?;
+    tracing::info!(
+        tls = tls.is_some(),
+        mtls = cfg.tls.tls_client_ca.is_some(),
+        api_keys = auth.enabled(),
+        episode_owner = ?auth.episode_owner(),
+        "access"
+    );
+    Ok(Access {
+        call: call::CallLayer { errors },
+        auth,
+        tls,
+    })
+}
+
+/// Health, reflection and the policy service on one router, behind the access layers.
 fn router<H: tonic_health::pb::health_server::Health>(
     health: tonic_health::pb::health_server::HealthServer<H>,
     service: grpc::PolicyService,
     limits: &Limits,
-    errors: prometheus::IntCounterVec,
+    access: Access,
 ) -> anyhow::Result<Router> {
     // Reflection in both versions: grpcurl speaks v1, Python's grpcio-reflection client v1alpha.
     let reflection = || {
@@ -302,8 +339,17 @@ fn router<H: tonic_health::pb::health_server::Health>(
     let policy = pb::policy_server::PolicyServer::new(service)
         .max_decoding_message_size(limits.max_message_bytes.saturating_mul(4))
         .max_encoding_message_size(limits.max_message_bytes.saturating_mul(4));
-    Ok(tonic::transport::Server::builder()
-        .layer(call::CallLayer { errors })
+    let mut server = tonic::transport::Server::builder();
+    if let Some(tls) = access.tls {
+        server = server.tls_config(tls).map_err(|e| {
+            anyhow::anyhow!("TLS settings (--tls-cert, --tls-key, --tls-client-ca): {e}")
+        })?;
+    }
+    // The call layer outside the auth layer: a rejected call's status passes through it as
+    // it is, and a deadline covers the whole call.
+    Ok(server
+        .layer(access.call)
+        .layer(access.auth)
         .add_service(health)
         .add_service(reflection().build_v1()?)
         .add_service(reflection().build_v1alpha()?)

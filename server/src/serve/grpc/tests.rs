@@ -144,6 +144,11 @@ fn service(max_in_flight: usize) -> (PolicyService, Arc<Gate>, mpsc::UnboundedRe
     (svc, gate, batches)
 }
 
+/// Episode `id` of the shared owner (what a call without the auth layer's owner is).
+fn k(id: &str) -> EpisodeKey {
+    EpisodeKey::new(Owner::Shared, id)
+}
+
 fn embedding() -> Arc<InstructionEmbedding> {
     Arc::new(InstructionEmbedding {
         tokens: candle_core::Tensor::zeros(
@@ -171,12 +176,12 @@ fn step_request(id: &str) -> pb::PlanRequest {
 /// Starts episode "e" (seed 1) and takes three steps through the gate.
 async fn three_steps(svc: &PolicyService, gate: &Gate) {
     svc.episodes
-        .start("e", "go".into(), embedding(), 1, IfLive::Restart)
+        .start(&k("e"), "go".into(), embedding(), 1, IfLive::Restart)
         .unwrap();
     gate.add_permits(3);
     for k in 0..3 {
         let r = svc
-            .step(step_request("e"), None, Instant::now())
+            .step(Owner::Shared, step_request("e"), None, Instant::now())
             .await
             .unwrap();
         assert_eq!(r.step, k);
@@ -193,7 +198,10 @@ async fn step_in_flight(
     }
     let in_flight = tokio::spawn({
         let svc = svc.clone();
-        async move { svc.step(step_request("e"), None, Instant::now()).await }
+        async move {
+            svc.step(Owner::Shared, step_request("e"), None, Instant::now())
+                .await
+        }
     });
     assert_eq!(batches.recv().await, Some(1), "the step reached the model");
     in_flight
@@ -215,7 +223,7 @@ async fn ending_an_episode_while_its_step_is_in_flight_counts_its_steps_and_fail
     let err = in_flight.await.unwrap().unwrap_err();
     assert_eq!(Status::from(err).code(), Code::Aborted);
     let err = svc
-        .step(step_request("e"), None, Instant::now())
+        .step(Owner::Shared, step_request("e"), None, Instant::now())
         .await
         .unwrap_err();
     assert_eq!(
@@ -231,7 +239,7 @@ async fn restarting_an_episode_while_its_step_is_in_flight_is_never_lost() {
     three_steps(&svc, &gate).await;
     let in_flight = step_in_flight(&svc, &mut batches).await;
     svc.episodes
-        .start("e", "go".into(), embedding(), 2, IfLive::Restart)
+        .start(&k("e"), "go".into(), embedding(), 2, IfLive::Restart)
         .unwrap();
     gate.add_permits(2);
     let err = Status::from(in_flight.await.unwrap().unwrap_err());
@@ -239,7 +247,7 @@ async fn restarting_an_episode_while_its_step_is_in_flight_is_never_lost() {
     assert!(err.message().contains("restarted"), "{}", err.message());
     // The old step's result did not land in the new episode: it starts at step 0, seed 2.
     let r = svc
-        .step(step_request("e"), None, Instant::now())
+        .step(Owner::Shared, step_request("e"), None, Instant::now())
         .await
         .unwrap();
     assert_eq!((r.step, r.seed), (0, 2));
