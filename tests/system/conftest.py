@@ -94,17 +94,20 @@ def tiny_config(tmp_path_factory) -> pathlib.Path:
 
 @contextlib.contextmanager
 def serving(binary: pathlib.Path, checkpoint: pathlib.Path, workdir: pathlib.Path,
-            address: str | None = None):
+            address: str | None = None, args: tuple = (), client_args: dict | None = None,
+            env: dict | None = None):
     """``skilldiffuser serve`` on ``address`` (default: a free loopback port) until SERVING; yields
     (address, process) and stops it with SIGTERM, failing the test unless it exits 0. The log is
-    ``workdir/serve.log``."""
+    ``workdir/serve.log``. ``args`` are more flags for ``serve`` and ``env`` more environment
+    variables; ``client_args`` are the PolicyClient arguments that reach its health check (TLS)."""
     address = address or f"127.0.0.1:{free_port()}"
     log_path = workdir / "serve.log"
     log = log_path.open("w")
     proc = subprocess.Popen([str(binary), "serve", "--checkpoint", str(checkpoint), "--addr", address,
-                             "--metrics-addr", "off"], stdout=log, stderr=subprocess.STDOUT)
+                             "--metrics-addr", "off", *map(str, args)], stdout=log, stderr=subprocess.STDOUT,
+                            env={**os.environ, **(env or {})})
     try:
-        client = PolicyClient(address)
+        client = PolicyClient(address, **(client_args or {}))
         deadline = time.monotonic() + 120
         while True:
             if proc.poll() is not None:

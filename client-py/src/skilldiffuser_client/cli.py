@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import pathlib
 import sys
 
@@ -99,6 +100,24 @@ def _common_arguments(m: argparse.ArgumentParser, suite) -> None:
                    help="run episodes as Ray tasks on the cluster at ADDRESS (e.g. auto, ray://host:10001) "
                         "or, without one, on a new local cluster of --workers CPUs")
     m.add_argument("--out", type=pathlib.Path, help=f"results directory (default {d.out})")
+    m.add_argument("--api-key", help="API key for a server started with --api-key (default: "
+                                     "$SKILLDIFFUSER_API_KEY; the environment keeps it out of `ps`)")
+    m.add_argument("--tls-ca", type=pathlib.Path, metavar="FILE",
+                   help="connect with TLS, trusting this CA certificate (PEM) for the server's "
+                        "(default: $SKILLDIFFUSER_TLS_CA)")
+
+
+def _connection_settings(a: argparse.Namespace) -> None:
+    """--api-key and --tls-ca into the environment, where every connection of the evaluation
+    reads them (:func:`.eval_common.connect`), worker processes and a local Ray cluster included."""
+    from .eval_common import API_KEY_ENV, TLS_CA_ENV  # noqa: PLC0415
+
+    if a.api_key:
+        os.environ[API_KEY_ENV] = a.api_key
+    if a.tls_ca:
+        if not a.tls_ca.is_file():
+            raise SystemExit(f"skilldiffuser-eval: --tls-ca {a.tls_ca}: no such file")
+        os.environ[TLS_CA_ENV] = str(a.tls_ca.resolve())
 
 
 def eval_main(argv: list[str] | None = None) -> int:
@@ -111,6 +130,7 @@ def eval_main(argv: list[str] | None = None) -> int:
         _common_arguments(m, suite)
         suite.add_arguments(m)
     a = p.parse_args(argv)
+    _connection_settings(a)
     suite = suites[a.suite]
     names = {f.name for f in dataclasses.fields(suite.config_type)} - {"suite"}
     fields = {k: v for k, v in vars(a).items() if k in names and v is not None}

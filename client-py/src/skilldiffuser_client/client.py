@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import collections
 import queue
 import threading
 import time
 import uuid
 from dataclasses import dataclass, field
+from typing import Any
 
 import grpc
 import numpy as np
@@ -55,6 +57,38 @@ class PlanResult:
     step: int
     seed: int
     timing_ns: dict[str, int]
+
+
+class _CallDetails(collections.namedtuple("_CallDetails", ("method", "timeout", "metadata", "credentials",
+                                                          "wait_for_ready", "compression")),
+                   grpc.ClientCallDetails):
+    pass
+
+
+class _ApiKey(grpc.UnaryUnaryClientInterceptor, grpc.UnaryStreamClientInterceptor,
+              grpc.StreamUnaryClientInterceptor, grpc.StreamStreamClientInterceptor):
+    """Adds ``authorization: Bearer <key>`` to every call (unary, streams, health) beside the
+    call's own metadata. Metadata rather than call credentials: grpc refuses call credentials on
+    a channel without TLS, and a server on loopback may take keys without TLS."""
+
+    def __init__(self, key: str):
+        self._header = ("authorization", f"Bearer {key}")
+
+    def _details(self, d: Any) -> _CallDetails:
+        return _CallDetails(d.method, d.timeout, (*(d.metadata or ()), self._header), d.credentials,
+                            d.wait_for_ready, d.compression)
+
+    def intercept_unary_unary(self, continuation: Any, details: Any, request: Any) -> Any:
+        return continuation(self._details(details), request)
+
+    def intercept_unary_stream(self, continuation: Any, details: Any, request: Any) -> Any:
+        return continuation(self._details(details), request)
+
+    def intercept_stream_unary(self, continuation: Any, details: Any, requests: Any) -> Any:
+        return continuation(self._details(details), requests)
+
+    def intercept_stream_stream(self, continuation: Any, details: Any, requests: Any) -> Any:
+        return continuation(self._details(details), requests)
 
 
 def observation_message(obs: np.ndarray) -> pb.Observation:
@@ -189,17 +223,32 @@ class PolicyClient:
     >>> client = PolicyClient("127.0.0.1:50051"); client.wait_ready()
     >>> with client.episode("open a drawer", seed=0) as ep:
     ...     result = ep.plan(obs)
+
+    ``api_key`` is sent on every call (``authorization: Bearer <key>``) to a server started with
+    ``--api-key``. Any of ``root_certificates`` (the CA that signed the server's certificate),
+    ``certificate_chain`` and ``private_key`` (this client's certificate and key, for a server
+    that requires one: ``--tls-client-ca``), PEM bytes, makes the connection TLS; without
+    ``root_certificates``, the system's roots are trusted. Episodes belong to the connection (or
+    the key) that started them: another ``PolicyClient`` cannot see this one's episodes unless
+    both use the same key.
     """
 
     def __init__(self, address: str = "127.0.0.1:50051", timeout: float | None = 120.0, *,
-                 restart_lost_episodes: bool = False):
+                 restart_lost_episodes: bool = False, api_key: str | None = None,
+                 root_certificates: bytes | None = None, certificate_chain: bytes | None = None,
+                 private_key: bytes | None = None):
         self.address = address
         self.timeout = timeout
         #: On NOT_FOUND for a unary Plan, start the episode again and retry once (behind a proxy,
         #: when the replica holding it went away) instead of raising.
         self.restart_lost_episodes = restart_lost_episodes
-        self._channel = grpc.insecure_channel(address,
-                                              options=[("grpc.max_receive_message_length", 64 << 20)])
+        options = [("grpc.max_receive_message_length", 64 << 20)]
+        if root_certificates is None and certificate_chain is None and private_key is None:
+            channel = grpc.insecure_channel(address, options=options)
+        else:
+            creds = grpc.ssl_channel_credentials(root_certificates, private_key, certificate_chain)
+            channel = grpc.secure_channel(address, creds, options=options)
+        self._channel = grpc.intercept_channel(channel, _ApiKey(api_key)) if api_key else channel
         self._stub = rpc.PolicyStub(self._channel)
         self._lock = threading.Lock()
 

@@ -8,6 +8,8 @@ tables and output files :mod:`.report`.
 from __future__ import annotations
 
 import contextlib
+import os
+import pathlib
 import zlib
 from collections.abc import Callable, Iterator, Mapping
 
@@ -26,13 +28,24 @@ Act = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, int | None]]
 
 # Per-process connections by address (worker processes keep theirs for their life).
 _CLIENTS: dict[str, PolicyClient] = {}
+#: The connection settings, read from the environment (``skilldiffuser-eval --api-key / --tls-ca``
+#: set them there) so that worker processes, which inherit it, connect as the parent does.
+API_KEY_ENV, TLS_CA_ENV = "SKILLDIFFUSER_API_KEY", "SKILLDIFFUSER_TLS_CA"
+
+
+def connect(address: str) -> PolicyClient:
+    """A new connection to ``address`` with the API key (``$SKILLDIFFUSER_API_KEY``) and, for TLS,
+    the CA of the server's certificate (a PEM file at ``$SKILLDIFFUSER_TLS_CA``), if set."""
+    ca = os.environ.get(TLS_CA_ENV)
+    return PolicyClient(address, api_key=os.environ.get(API_KEY_ENV) or None,
+                        root_certificates=pathlib.Path(ca).read_bytes() if ca else None)
 
 
 def client_for(address: str) -> PolicyClient:
     """This process's connection to ``address`` (made and health-checked on first use)."""
     c = _CLIENTS.get(address)
     if c is None:
-        c = PolicyClient(address)
+        c = connect(address)
         c.wait_ready()
         _CLIENTS[address] = c
     return c
@@ -46,7 +59,7 @@ def close_clients() -> None:
 
 def server_info(address: str) -> PolicyInfo:
     """The served model's spec, or a clear error when nothing is SERVING at ``address``."""
-    client = PolicyClient(address)
+    client = connect(address)
     try:
         try:
             client.wait_ready(timeout=60)
