@@ -32,7 +32,23 @@ class PolicyStub(object):
     INVALID_ARGUMENT naming the field (a message that does not decode too, with the decoder's
     message), a message over 4 × max_message_bytes OUT_OF_RANGE, an unknown or evicted episode
     NOT_FOUND, a step that lost a race for its episode ABORTED, a full server RESOURCE_EXHAUSTED,
-    a loading one UNAVAILABLE, a passed deadline DEADLINE_EXCEEDED, a bug INTERNAL.
+    a loading one UNAVAILABLE, a passed deadline DEADLINE_EXCEEDED, a bug INTERNAL, a call
+    without a valid API key (when the server has keys) UNAUTHENTICATED.
+
+    Access. A server started with API keys (--api-key, --api-keys-file) answers every call that
+    does not carry one of them as `authorization: Bearer <key>` with UNAUTHENTICATED and one fixed
+    message (the same for a missing and a wrong key). grpc.health.v1 needs no key unless
+    --auth-health; reflection needs one unless --open-reflection. TLS and mTLS are the transport's
+    (--tls-cert, --tls-key, --tls-client-ca): a client the handshake refuses gets no status at all.
+
+    Ownership. An episode belongs to whoever started it: the API key, with keys; without keys,
+    the connection (unless the server runs with --episode-owner none, where anyone who names an id
+    reaches its episode). Every call names episodes in its owner's space only: another owner's
+    episode under the same id is NOT_FOUND for Plan and EndEpisode, with the same message as an id
+    nobody uses, and StartEpisode or a PlanStream with that id starts an episode of the caller's
+    own, leaving the other one alone. Nothing a caller sends reaches or reveals another's episodes.
+    Without keys, a client that reconnects (a new connection) no longer sees the episodes of its old
+    connection: they answer NOT_FOUND and are evicted after the idle TTL.
     """
 
     def __init__(self, channel):
@@ -75,7 +91,23 @@ class PolicyServicer(object):
     INVALID_ARGUMENT naming the field (a message that does not decode too, with the decoder's
     message), a message over 4 × max_message_bytes OUT_OF_RANGE, an unknown or evicted episode
     NOT_FOUND, a step that lost a race for its episode ABORTED, a full server RESOURCE_EXHAUSTED,
-    a loading one UNAVAILABLE, a passed deadline DEADLINE_EXCEEDED, a bug INTERNAL.
+    a loading one UNAVAILABLE, a passed deadline DEADLINE_EXCEEDED, a bug INTERNAL, a call
+    without a valid API key (when the server has keys) UNAUTHENTICATED.
+
+    Access. A server started with API keys (--api-key, --api-keys-file) answers every call that
+    does not carry one of them as `authorization: Bearer <key>` with UNAUTHENTICATED and one fixed
+    message (the same for a missing and a wrong key). grpc.health.v1 needs no key unless
+    --auth-health; reflection needs one unless --open-reflection. TLS and mTLS are the transport's
+    (--tls-cert, --tls-key, --tls-client-ca): a client the handshake refuses gets no status at all.
+
+    Ownership. An episode belongs to whoever started it: the API key, with keys; without keys,
+    the connection (unless the server runs with --episode-owner none, where anyone who names an id
+    reaches its episode). Every call names episodes in its owner's space only: another owner's
+    episode under the same id is NOT_FOUND for Plan and EndEpisode, with the same message as an id
+    nobody uses, and StartEpisode or a PlanStream with that id starts an episode of the caller's
+    own, leaving the other one alone. Nothing a caller sends reaches or reveals another's episodes.
+    Without keys, a client that reconnects (a new connection) no longer sees the episodes of its old
+    connection: they answer NOT_FOUND and are evicted after the idle TTL.
     """
 
     def GetPolicyInfo(self, request, context):
@@ -86,8 +118,10 @@ class PolicyServicer(object):
         raise NotImplementedError('Method not implemented!')
 
     def StartEpisode(self, request, context):
-        """Starts (or, for an existing id, restarts) an episode. A restart does not wait for a step of
-        the old episode that is in flight: that step fails with ABORTED and its result is discarded.
+        """Starts (or, for an id of the caller's that is live, restarts) an episode. A restart does not
+        wait for a step of the old episode that is in flight: that step fails with ABORTED and its
+        result is discarded. Another owner's episode under the same id is not restarted: this starts
+        one of the caller's own.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
@@ -113,11 +147,12 @@ class PolicyServicer(object):
         """One episode per stream: the first request starts it (its episode_id, empty for a
         server-generated one, its instruction and seed), replies come in order, and the episode ends
         when the stream does. A stream only ever starts an episode of its own: a first episode_id
-        that names a live episode gets ALREADY_EXISTS (the live episode is untouched). If a
-        StartEpisode restarts its episode, the stream's next step gets ABORTED (NOT_FOUND if an
-        EndEpisode ended it) and the stream's end leaves the new episode alone. The first failure
-        (of a step, or a message that does not decode or is over the size limit) is the stream's
-        final status.
+        that names a live episode of the same owner gets ALREADY_EXISTS (the live episode is
+        untouched). The stream's episode is its owner's, as a unary one's would be: another owner's
+        unary calls that name it get NOT_FOUND. If a StartEpisode restarts its episode, the stream's
+        next step gets ABORTED (NOT_FOUND if an EndEpisode ended it) and the stream's end leaves the
+        new episode alone. The first failure (of a step, or a message that does not decode or is
+        over the size limit) is the stream's final status.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
@@ -166,7 +201,23 @@ class Policy(object):
     INVALID_ARGUMENT naming the field (a message that does not decode too, with the decoder's
     message), a message over 4 × max_message_bytes OUT_OF_RANGE, an unknown or evicted episode
     NOT_FOUND, a step that lost a race for its episode ABORTED, a full server RESOURCE_EXHAUSTED,
-    a loading one UNAVAILABLE, a passed deadline DEADLINE_EXCEEDED, a bug INTERNAL.
+    a loading one UNAVAILABLE, a passed deadline DEADLINE_EXCEEDED, a bug INTERNAL, a call
+    without a valid API key (when the server has keys) UNAUTHENTICATED.
+
+    Access. A server started with API keys (--api-key, --api-keys-file) answers every call that
+    does not carry one of them as `authorization: Bearer <key>` with UNAUTHENTICATED and one fixed
+    message (the same for a missing and a wrong key). grpc.health.v1 needs no key unless
+    --auth-health; reflection needs one unless --open-reflection. TLS and mTLS are the transport's
+    (--tls-cert, --tls-key, --tls-client-ca): a client the handshake refuses gets no status at all.
+
+    Ownership. An episode belongs to whoever started it: the API key, with keys; without keys,
+    the connection (unless the server runs with --episode-owner none, where anyone who names an id
+    reaches its episode). Every call names episodes in its owner's space only: another owner's
+    episode under the same id is NOT_FOUND for Plan and EndEpisode, with the same message as an id
+    nobody uses, and StartEpisode or a PlanStream with that id starts an episode of the caller's
+    own, leaving the other one alone. Nothing a caller sends reaches or reveals another's episodes.
+    Without keys, a client that reconnects (a new connection) no longer sees the episodes of its old
+    connection: they answer NOT_FOUND and are evicted after the idle TTL.
     """
 
     @staticmethod
