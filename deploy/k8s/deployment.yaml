@@ -38,6 +38,13 @@ spec:
             - { name: SKILLDIFFUSER_SHUTDOWN_GRACE_SECS, value: "20" }
             - { name: SKILLDIFFUSER_LOG_FORMAT, value: json }
             - { name: RAYON_NUM_THREADS, value: "1" }
+            # Behind the proxy (envoy.yaml) an episode's calls arrive over the proxy's connections,
+            # so episodes cannot belong to a connection (docs/deploy.md, "Security"). Either let
+            # them belong to nobody, as here (anyone who reaches the pod and names an id may step
+            # it), or turn on API keys, which own episodes through any proxy: delete this entry
+            # and uncomment the next, with a Secret holding one key per line under `keys`.
+            - { name: SKILLDIFFUSER_EPISODE_OWNER, value: none }
+            # - { name: SKILLDIFFUSER_API_KEYS_FILE, value: /etc/skilldiffuser/keys }
           # Sized from a measured run (docs/deploy.md): the model thread keeps one core busy
           # under load; RSS stays under 400 MiB with the default limits.
           resources:
