@@ -85,7 +85,8 @@ def test_fuzzed_state_requests(served):
     rng = np.random.default_rng(20261217)
     dim = 39
     obs = np.zeros(dim, np.float32)
-    with PolicyClient(served.address) as client, grpc.insecure_channel(served.address) as channel:
+    with PolicyClient(served.address) as client:
+        channel = client._channel  # episodes belong to the connection that started them
         episode = client.episode("reach the goal point", seed=3)
         valid = pb.PlanRequest(episode_id=episode.episode_id,
                                observation=pb.Observation(state=pb.StateVector(values=obs.tolist())))
@@ -155,7 +156,8 @@ def image_server(binary, serve, tmp_path_factory):
 def test_fuzzed_pngs(image_server):
     address, proc = image_server
     rng = np.random.default_rng(11)
-    with PolicyClient(address) as client, grpc.insecure_channel(address) as channel:
+    with PolicyClient(address) as client:
+        channel = client._channel  # episodes belong to the connection that started them
         h, w, _ = client.info().observation_shape
         episode = client.episode("reach the goal point", seed=3)
         good = png(w, h, rng.bytes(w * h * 3))
