@@ -6,9 +6,10 @@ RUN apt-get update && apt-get install -y --no-install-recommends \
     && rm -rf /var/lib/apt/lists/* \
     && useradd --system --uid 10001 --user-group --create-home --shell /usr/sbin/nologin eval
 WORKDIR /client
+COPY docker/eval-constraints.txt /tmp/constraints.txt
 COPY client-py/pyproject.toml client-py/README.md ./
 COPY client-py/src src
-RUN pip install --no-cache-dir ".[sim,plots]"
+RUN pip install --no-cache-dir -c /tmp/constraints.txt ".[sim,plots]"
 # Results go to /results: mount a directory the eval user (10001) may write.
 RUN mkdir /results && chown eval:eval /results
 USER 10001:10001
