@@ -68,7 +68,8 @@ context_with_certs() {
 make_rust() {
   local ctx toolchain
   ctx="$(context_with_certs)"
-  toolchain="$(rustc +"$RUST_VERSION" --print sysroot)"
+  # From the repository root, rustup resolves rust-toolchain.toml: the pinned toolchain.
+  toolchain="$(rustc --print sysroot)"
   # rustc, cargo and the x86_64 std only: the docs under share/ are 0.8 GB.
   tar -C "$toolchain" -c bin lib libexec etc | tar -C "$ctx" -x --one-top-level=toolchain
   cat > "$ctx/Dockerfile" <<EOF
