@@ -89,6 +89,12 @@ def percentiles(xs: list[float]) -> dict[str, float]:
     return {"n": len(xs), "p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99))}
 
 
+def shown(path: pathlib.Path) -> str:
+    """``path`` relative to the repository when inside it, so reports name no machine's paths."""
+    path = path.resolve()
+    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
+
+
 def free_address() -> str:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -140,7 +146,7 @@ def soak(args: argparse.Namespace) -> dict:
         server.terminate()
         code = server.wait(timeout=60)
     return {
-        "checkpoint": str(args.checkpoint), "episodes_concurrent": args.episodes, "stream_episodes": n_stream,
+        "checkpoint": shown(args.checkpoint), "episodes_concurrent": args.episodes, "stream_episodes": n_stream,
         "episode_steps": args.episode_steps, "duration_s": elapsed, "calls": calls,
         "calls_per_s": steady / max(elapsed - args.warmup, 1e-9), "episodes_run": tally.episodes,
         "replan": percentiles(tally.latency[True]), "step": percentiles(tally.latency[False]),

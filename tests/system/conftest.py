@@ -69,6 +69,13 @@ def free_port() -> int:
 
 
 @pytest.fixture(scope="session")
+def free_address():
+    """A loopback ``host:port`` nothing listens on right now (:func:`free_port`), for a test that
+    starts servers at an address of its choosing."""
+    return lambda: f"127.0.0.1:{free_port()}"
+
+
+@pytest.fixture(scope="session")
 def binary() -> pathlib.Path:
     """The ``skilldiffuser`` release binary."""
     path = pathlib.Path(os.environ.get("SKILLDIFFUSER_BIN", REPO / "target" / "release" / "skilldiffuser"))

@@ -5,6 +5,7 @@ be finite, and the server must keep serving a normal episode afterwards."""
 
 from __future__ import annotations
 
+import pathlib
 import struct
 import zlib
 
@@ -146,9 +147,7 @@ def png(width: int, height: int, pixels: bytes, *, claim: tuple[int, int] | None
 
 @pytest.fixture(scope="module")
 def image_server(binary, serve, tmp_path_factory):
-    from pathlib import Path
-
-    checkpoint = Path(__file__).resolve().parents[2] / "models" / "mt10-image"
+    checkpoint = pathlib.Path(__file__).resolve().parents[2] / "models" / "mt10-image"
     with serve(binary, checkpoint, tmp_path_factory.mktemp("fuzz-image")) as (address, proc):
         yield address, proc
 

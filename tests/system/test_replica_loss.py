@@ -4,8 +4,6 @@
 
 from __future__ import annotations
 
-import socket
-
 import grpc
 import numpy as np
 import pytest
@@ -20,15 +18,9 @@ def _obs(t: int) -> np.ndarray:
     return np.linspace(-0.5, 0.5, 39, dtype=np.float32) + 0.01 * t
 
 
-def _address() -> str:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return f"127.0.0.1:{s.getsockname()[1]}"
-
-
 @pytest.mark.parametrize("restart", [True, False], ids=["restart", "raise"])
-def test_episode_outlives_its_server(served, serve, tmp_path, restart):
-    address = _address()
+def test_episode_outlives_its_server(served, serve, free_address, tmp_path, restart):
+    address = free_address()
     with PolicyClient(address, restart_lost_episodes=restart) as client:
         with serve(served.binary, served.checkpoint, tmp_path, address=address):
             ep = client.episode(INSTRUCTION, seed=5)
