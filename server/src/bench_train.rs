@@ -34,6 +34,9 @@ pub struct BenchTrainArgs {
     /// Timed steps; the median is printed.
     #[arg(long, default_value_t = 10)]
     pub steps: usize,
+    /// Threads per step (`training.threads`: data-parallel shards of the batch).
+    #[arg(long, default_value_t = TrainConfig::default().threads)]
+    pub threads: usize,
 }
 
 /// Random normalised latents, actions and instruction tokens of `cfg`'s shapes.
@@ -74,8 +77,10 @@ fn time_config(name: &str, args: &BenchTrainArgs) -> anyhow::Result<(usize, f64)
     cfg.validate()?;
     let tcfg = TrainConfig {
         batch_size: args.batch_size,
+        threads: args.threads,
         ..Default::default()
     };
+    tcfg.validate()?;
     let mut rng = Rng::new(tcfg.seed);
     let data = synthetic(&cfg, &mut rng)?;
     let store = ParamStore::new(tcfg.seed);
@@ -99,8 +104,8 @@ fn time_config(name: &str, args: &BenchTrainArgs) -> anyhow::Result<(usize, f64)
 pub fn run(args: &BenchTrainArgs) -> anyhow::Result<()> {
     let p = probes()?;
     println!(
-        "sgemm {:.0} GFLOP/s on {} thread(s); batch {}, median of {} steps after {} untimed",
-        p.sgemm_gflops, p.threads, args.batch_size, args.steps, args.warmup
+        "sgemm {:.0} GFLOP/s on {} thread(s); batch {} on {} training thread(s), median of {} steps after {} untimed",
+        p.sgemm_gflops, p.threads, args.batch_size, args.threads, args.steps, args.warmup
     );
     println!("\n| config | parameters | ms / step | steps / hour |\n|---|---|---|---|");
     for name in &args.configs {

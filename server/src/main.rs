@@ -180,6 +180,10 @@ struct TrainArgs {
     /// Override training.steps (e.g. to extend a resumed run).
     #[arg(long)]
     steps: Option<u64>,
+    /// Override training.threads: data-parallel shards of each batch, one thread each (a
+    /// resumed run continues bit-identically only with the thread count it started with).
+    #[arg(long)]
+    threads: Option<usize>,
     /// Language encoder directory (default: where scripts/setup-encoder.sh installs it).
     #[arg(long, env = "SKILLDIFFUSER_LANGUAGE_ENCODER")]
     language_encoder: Option<PathBuf>,
@@ -271,6 +275,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 out: a.out.clone(),
                 resume: a.resume,
                 steps: a.steps,
+                threads: a.threads,
                 quiet: a.quiet,
                 image_encoder: a.image_encoder,
             };

@@ -34,6 +34,7 @@ fn job(
         out: out.into(),
         resume,
         steps,
+        threads: None,
         quiet: true,
         image_encoder: None,
     }

@@ -1,8 +1,8 @@
-"""``skilldiffuser-dataset``: converts datasets between our format (docs/dataset.md) and Minari.
+"""``skilldiffuser-dataset``: works on dataset directories already collected (docs/dataset.md).
 
-A separate command rather than ``skilldiffuser-collect --format minari``: export works on any
-dataset directory already collected (or written by ``dataset::write``) without simulating it
-again, and import — the reverse — has no collector to belong to.
+Converts them to and from Minari, and relabels LOReL-style play data from its stored states
+(:mod:`.lorel_relabel`). A separate command rather than flags of ``skilldiffuser-collect``: each
+works on a dataset without simulating it again, and import has no collector to belong to.
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ import pathlib
 import sys
 
 from .dataset import read_manifest
+from .lorel_relabel import MODES, relabel_lorel
 
 MINARI_MISSING = "Minari is not installed: pip install 'skilldiffuser-client[minari]' (Python >= 3.11)"
 
@@ -32,12 +33,31 @@ def _parser() -> argparse.ArgumentParser:
     i.add_argument("--instruction", default=None,
                    help="instruction for episodes that have none (without it they are an error)")
     i.add_argument("--suite", default=None, help="manifest suite (default: the exported one, else the id)")
+    r = sub.add_parser("relabel-lorel", help="relabel LOReL-style play data from its stored states")
+    r.add_argument("data", type=pathlib.Path, help="dataset written by skilldiffuser-collect lorel")
+    r.add_argument("--out", type=pathlib.Path, required=True, help="dataset directory to write")
+    r.add_argument("--mode", choices=MODES, default="motions",
+                   help="first-hold: cut each episode where its label first holds; motions: also one "
+                        "episode per motion of a multi-motion label (default)")
     return p
 
 
+def _relabel(a: argparse.Namespace) -> None:
+    s = relabel_lorel(a.data, a.out, a.mode)
+    print(f"wrote {a.out}: {s.written} episodes, {s.steps_after} steps "
+          f"(from {s.read} episodes, {s.steps_before} steps; mode {a.mode})")
+
+
 def dataset_main(argv: list[str] | None = None) -> int:
-    """``skilldiffuser-dataset export-minari DIR --id ID | import-minari ID --out DIR [...]``."""
+    """``skilldiffuser-dataset export-minari DIR --id ID | import-minari ID --out DIR [...] |
+    relabel-lorel DIR --out DIR [--mode M]``."""
     a = _parser().parse_args(argv)
+    if a.command == "relabel-lorel":
+        try:
+            _relabel(a)
+        except (ValueError, FileNotFoundError) as e:
+            raise SystemExit(f"skilldiffuser-dataset: {e}") from e
+        return 0
     try:
         from . import minari_io  # noqa: PLC0415 — Minari is an optional extra
     except ImportError as e:

@@ -50,6 +50,11 @@ impl AdamW {
         })
     }
 
+    /// The variables this optimiser updates.
+    pub fn vars(&self) -> impl Iterator<Item = &Var> {
+        self.vars.iter().map(|(_, v)| v)
+    }
+
     /// Global L2 norm of the gradients of this optimiser's variables.
     pub fn grad_norm(&self, grads: &GradStore) -> candle_core::Result<f64> {
         let mut total = 0f64;

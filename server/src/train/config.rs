@@ -49,6 +49,10 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Train on failed demonstrations too.
     pub include_failed: bool,
+    /// Threads a step runs on: the batch is split into this many shards, each forward and
+    /// backward on its own thread, and the gradients averaged (`train::parallel`). Results are
+    /// reproducible for a fixed seed and thread count; 1 and 2 threads give different runs.
+    pub threads: usize,
 }
 
 impl Default for TrainConfig {
@@ -71,6 +75,7 @@ impl Default for TrainConfig {
             log_every: 50,
             seed: 0,
             include_failed: false,
+            threads: 1,
         }
     }
 }
@@ -112,6 +117,10 @@ impl TrainConfig {
         );
         ensure!(self.ema_every >= 1, "training.ema_every must be at least 1");
         ensure!(self.log_every >= 1, "training.log_every must be at least 1");
+        ensure!(
+            (1..=self.batch_size).contains(&self.threads),
+            "training.threads must be between 1 and training.batch_size"
+        );
         Ok(())
     }
 }

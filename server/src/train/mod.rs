@@ -6,6 +6,7 @@ pub mod config;
 pub mod dataset;
 mod encoder_pretrain;
 mod latents;
+mod parallel;
 mod progress;
 mod snapshot;
 pub mod step;

@@ -4,13 +4,16 @@
 //! codebook projections and the U-Net with L_VQ + λ·L_diff; the codebook itself follows its EMA.
 
 use super::adamw::{AdamW, AdamWParams};
-use super::batches::LatentData;
+use super::batches::{Batch, LatentData};
 use super::config::TrainConfig;
+use super::parallel::{merge_grads, shard_ranges};
 use crate::policy::diffusion;
 use crate::policy::model::{Condition, Policy, SkillDiffuser, names};
 use crate::policy::params::ParamStore;
 use crate::policy::rng::Rng;
 use anyhow::bail;
+use candle_core::Tensor;
+use candle_core::backprop::GradStore;
 use serde::{Deserialize, Serialize};
 
 /// Losses of one step.
@@ -46,6 +49,118 @@ pub fn optimisers(store: &ParamStore, tcfg: &TrainConfig) -> anyhow::Result<(Ada
     ))
 }
 
+/// What one shard's forward and backward give: both optimisers' gradients, the losses and
+/// the codebook's inputs for its EMA.
+struct ShardOut {
+    main: GradStore,
+    inverse: GradStore,
+    diffusion: f64,
+    commitment: f64,
+    inverse_loss: f64,
+    codes: Option<(Tensor, Vec<u32>)>,
+}
+
+/// The losses and gradients of one batch (or shard) under a planner policy.
+fn shard_step(
+    model: &SkillDiffuser,
+    batch: &Batch,
+    tcfg: &TrainConfig,
+    rng: &mut Rng,
+) -> anyhow::Result<ShardOut> {
+    let Policy::Planner {
+        unet,
+        inverse_dynamics,
+        condition,
+    } = &model.policy
+    else {
+        bail!("shard_step is for planner policies");
+    };
+    // 1. the condition (skills → codes, straight-through, L_VQ; or the language MLP) → λ·L_diff
+    let (cond, commitment, codes) = match condition {
+        Condition::Skills { predictor, vq } => {
+            let z = predictor.forward(&batch.skill, Some(rng))?;
+            let q = vq.forward(&z, true, rng)?;
+            (
+                q.quantized,
+                Some(q.commitment_loss),
+                Some((q.codes_in, q.indices)),
+            )
+        }
+        Condition::Language(mlp) => (mlp.forward(&batch.skill)?, None, None),
+    };
+    let diff = diffusion::training_loss(
+        unet,
+        &model.schedule,
+        &model.cfg.diffusion,
+        &batch.plans,
+        &cond,
+        &batch.skill.current()?,
+        rng,
+    )?;
+    let mut loss = (&diff * tcfg.diffusion_loss_weight)?;
+    let mut l_commit = 0.0;
+    if let Some(c) = &commitment {
+        loss = (loss + c)?;
+        l_commit = c.to_scalar::<f32>()? as f64;
+    }
+    let main = loss.backward()?;
+    // 2. inverse dynamics on ground-truth transitions
+    let pred = inverse_dynamics.forward(&batch.inv_s, &batch.inv_next)?;
+    let inv = (pred - &batch.inv_actions)?.sqr()?.mean_all()?;
+    Ok(ShardOut {
+        main,
+        inverse: inv.backward()?,
+        diffusion: diff.to_scalar::<f32>()? as f64,
+        commitment: l_commit,
+        inverse_loss: inv.to_scalar::<f32>()? as f64,
+        codes,
+    })
+}
+
+/// The shards of `batch` on `tcfg.threads` threads (one shard on this thread when the codebook
+/// still needs its k-means initialisation, which must see the whole batch), with their weights.
+fn run_shards(
+    model: &SkillDiffuser,
+    batch: &Batch,
+    tcfg: &TrainConfig,
+    rng: &mut Rng,
+) -> anyhow::Result<(Vec<ShardOut>, Vec<f64>)> {
+    let vq_ready = match &model.policy {
+        Policy::Planner {
+            condition: Condition::Skills { vq, .. },
+            ..
+        } => vq.is_initialized()?,
+        _ => true,
+    };
+    if tcfg.threads <= 1 || !vq_ready {
+        return Ok((vec![shard_step(model, batch, tcfg, rng)?], vec![1.0]));
+    }
+    let b = batch.plans.dim(0)?;
+    let ranges = shard_ranges(b, tcfg.threads);
+    let shards = ranges
+        .iter()
+        .map(|&(s, n)| batch.rows(s, n))
+        .collect::<candle_core::Result<Vec<_>>>()?;
+    let mut rngs: Vec<Rng> = shards.iter().map(|_| rng.fork()).collect();
+    let (first_rng, other_rngs) = rngs.split_first_mut().expect("at least one shard");
+    let outs = std::thread::scope(|scope| {
+        let others: Vec<_> = shards[1..]
+            .iter()
+            .zip(other_rngs)
+            .map(|(shard, r)| scope.spawn(move || shard_step(model, shard, tcfg, r)))
+            .collect();
+        let first = shard_step(model, &shards[0], tcfg, first_rng);
+        std::iter::once(first)
+            .chain(others.into_iter().map(|h| {
+                h.join()
+                    .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
+            }))
+            .collect::<anyhow::Result<Vec<_>>>()
+    })?;
+    let weights = ranges.iter().map(|r| r.1 as f64 / b as f64).collect();
+    Ok((outs, weights))
+}
+
 /// One optimiser step of both optimisers on a fresh batch (what `bench-train` times).
 pub fn train_step(
     model: &SkillDiffuser,
@@ -62,72 +177,63 @@ pub fn train_step(
         cfg.skill_predictor.context,
         rng,
     )?;
-    let (unet, inverse_dynamics, condition) = match &model.policy {
-        Policy::Flat(mlp) => return flat_step(mlp, &batch, tcfg, main_opt),
-        Policy::Planner {
-            unet,
-            inverse_dynamics,
-            condition,
-        } => (unet, inverse_dynamics, condition),
-    };
-    // 1. the condition (skills → codes, straight-through, L_VQ; or the language MLP) → λ·L_diff
-    let (cond, commitment, vq) = match condition {
-        Condition::Skills { predictor, vq } => {
-            let z = predictor.forward(&batch.skill, Some(rng))?;
-            let q = vq.forward(&z, true, rng)?;
-            (
-                q.quantized.clone(),
-                Some(q.commitment_loss.clone()),
-                Some((vq, q)),
-            )
-        }
-        Condition::Language(mlp) => (mlp.forward(&batch.skill)?, None, None),
-    };
-    let diff = diffusion::training_loss(
-        unet,
-        &model.schedule,
-        &cfg.diffusion,
-        &batch.plans,
-        &cond,
-        &batch.skill.current()?,
-        rng,
-    )?;
-    let mut loss = (&diff * tcfg.diffusion_loss_weight)?;
-    let mut l_commit = 0.0;
-    if let Some(c) = &commitment {
-        loss = (loss + c)?;
-        l_commit = c.to_scalar::<f32>()? as f64;
+    if let Policy::Flat(mlp) = &model.policy {
+        return flat_step(mlp, &batch, tcfg, main_opt);
     }
-    let l_diff = diff.to_scalar::<f32>()? as f64;
+    let (outs, weights) = run_shards(model, &batch, tcfg, rng)?;
+    let mean = |f: fn(&ShardOut) -> f64| outs.iter().zip(&weights).map(|(o, w)| f(o) * w).sum();
+    let (l_diff, l_commit, l_inv): (f64, f64, f64) = (
+        mean(|o| o.diffusion),
+        mean(|o| o.commitment),
+        mean(|o| o.inverse_loss),
+    );
     if !l_diff.is_finite() || !l_commit.is_finite() {
         bail!(
             "training diverged: diffusion loss {l_diff}, commitment loss {l_commit} (lower training.lr?)"
         );
     }
-    main_opt.step(&loss.backward()?, tcfg.grad_clip)?;
+    let mut codes_in = Vec::new();
     let mut codes = Vec::new();
-    if let Some((vq, q)) = &vq {
-        vq.ema_update(&q.codes_in, &q.indices, rng)?;
-        codes = q.indices.clone();
+    let (mut main_grads, mut inv_grads) = (Vec::new(), Vec::new());
+    for o in outs {
+        main_grads.push(o.main);
+        inv_grads.push(o.inverse);
+        if let Some((x, idx)) = o.codes {
+            codes_in.push(x);
+            codes.extend(idx);
+        }
     }
-    // 2. inverse dynamics on ground-truth transitions
-    let pred = inverse_dynamics.forward(&batch.inv_s, &batch.inv_next)?;
-    let inv = (pred - &batch.inv_actions)?.sqr()?.mean_all()?;
-    inv_opt.step(&inv.backward()?, 0.0)?;
+    main_opt.step(&merged(main_grads, &weights, main_opt)?, tcfg.grad_clip)?;
+    if let Policy::Planner {
+        condition: Condition::Skills { vq, .. },
+        ..
+    } = &model.policy
+    {
+        vq.ema_update(&Tensor::cat(&codes_in, 0)?, &codes, rng)?;
+    }
+    inv_opt.step(&merged(inv_grads, &weights, inv_opt)?, 0.0)?;
     codes.sort_unstable();
     codes.dedup();
     Ok(StepLosses {
         diffusion: l_diff,
         commitment: l_commit,
-        inverse: inv.to_scalar::<f32>()? as f64,
+        inverse: l_inv,
         codes_used: codes.len(),
     })
+}
+
+/// The shards' gradients of `opt`'s variables as one store (one shard: its own store, unchanged).
+fn merged(mut stores: Vec<GradStore>, weights: &[f64], opt: &AdamW) -> anyhow::Result<GradStore> {
+    if stores.len() == 1 {
+        return Ok(stores.remove(0));
+    }
+    Ok(merge_grads(stores, weights, opt.vars())?)
 }
 
 /// Flat BC: regress the (normalised) action from language + the current latent.
 fn flat_step(
     mlp: &crate::policy::language_mlp::LanguageMlp,
-    batch: &super::batches::Batch,
+    batch: &Batch,
     tcfg: &TrainConfig,
     main_opt: &mut AdamW,
 ) -> anyhow::Result<StepLosses> {

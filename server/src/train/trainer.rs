@@ -42,6 +42,8 @@ pub struct TrainJob {
     pub resume: bool,
     /// Override `training.steps`.
     pub steps: Option<u64>,
+    /// Override `training.threads`.
+    pub threads: Option<usize>,
     /// No progress bar or log lines on stderr.
     pub quiet: bool,
     /// EfficientNet-Lite0 weights for image models (`None`: where scripts/setup-encoder.sh
@@ -95,7 +97,7 @@ pub fn train(job: &TrainJob, encoder: &LanguageEncoder) -> anyhow::Result<TrainS
 }
 
 /// The model and training configs: the checkpoint's on `--resume`, else the config file's
-/// (defaults shaped by the data); `--steps` overrides.
+/// (defaults shaped by the data); `--steps` and `--threads` override.
 fn configs(
     job: &TrainJob,
     spec: &DataSpec,
@@ -117,6 +119,10 @@ fn configs(
     if let Some(s) = job.steps {
         tcfg.steps = s;
     }
+    if let Some(t) = job.threads {
+        tcfg.threads = t;
+    }
+    tcfg.validate()?;
     if encoder.hidden_size() != model_cfg.language.hidden_size {
         bail!(
             "language encoder width {} ≠ model.language.hidden_size {}",

@@ -36,6 +36,7 @@ pub fn train_on(dir: &Path, name: &str, config: &str, data: PathBuf) -> PathBuf 
         out: out.clone(),
         resume: false,
         steps: None,
+        threads: None,
         quiet: true,
         image_encoder: None,
     };
