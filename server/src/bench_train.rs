@@ -3,7 +3,9 @@
 //! sgemm rate: where making training fast starts (docs/speed.md).
 
 use crate::bench::{median, probes, resolve};
+use crate::policy::language_mlp::PlannerKind;
 use crate::policy::model::{SkillDiffuser, UnetWeights};
+use crate::policy::packed::WeightPrecision;
 use crate::policy::params::ParamStore;
 use crate::policy::rng::Rng;
 use crate::train::TrainConfig;
@@ -71,8 +73,38 @@ fn synthetic(cfg: &crate::policy::ModelConfig, rng: &mut Rng) -> anyhow::Result<
     Ok(data)
 }
 
-/// Median milliseconds per training step of one config.
-fn time_config(name: &str, args: &BenchTrainArgs) -> anyhow::Result<(usize, f64)> {
+/// Multiply-adds of one window's forward pass, counted from the layer shapes: the U-Net (as
+/// planning counts it: convolutions and embedding projections), the skill predictor's
+/// projections and attention over `tokens` language tokens, and Ψ. A training step costs about
+/// three forwards (the backward computes the input's and the weights' gradients).
+fn forward_macs(model: &SkillDiffuser, tokens: usize) -> anyhow::Result<usize> {
+    let cfg = &model.cfg;
+    let Some(unet) = model.unet() else {
+        anyhow::bail!("bench-train times diffusion planners; this config is flat_bc")
+    };
+    let unet = unet
+        .frozen(WeightPrecision::F32)?
+        .cost_per_sample(cfg.horizon)
+        .0;
+    let d = cfg.observation.latent_dim();
+    let skills = if cfg.planner == PlannerKind::SkillDiffuser {
+        let sp = &cfg.skill_predictor;
+        let (w, n) = (sp.dim, tokens + sp.context);
+        let per_token = 4 * w * w + 2 * w * sp.mlp_dim;
+        let embed = tokens * cfg.language.hidden_size * w + sp.context * d * w;
+        embed + sp.layers * (n * per_token + 2 * n * n * w) + w * sp.skill_dim
+    } else {
+        0
+    };
+    let id = &cfg.inverse_dynamics;
+    let psi = (2 + id.history) * d * id.hidden_dim
+        + id.layers.saturating_sub(1) * id.hidden_dim * id.hidden_dim
+        + id.hidden_dim * cfg.action_dim;
+    Ok(unet + skills + psi)
+}
+
+/// Median milliseconds per training step of one config, and its counted GFLOP.
+fn time_config(name: &str, args: &BenchTrainArgs) -> anyhow::Result<(usize, f64, f64)> {
     let cfg = resolve(name)?;
     cfg.validate()?;
     let tcfg = TrainConfig {
@@ -87,6 +119,7 @@ fn time_config(name: &str, args: &BenchTrainArgs) -> anyhow::Result<(usize, f64)
     let model = SkillDiffuser::new(store.var_builder(), &cfg, UnetWeights::Trained)?;
     let (mut main, mut inverse) = optimisers(&store, &tcfg)?;
     let parameters = store.count(&[""]);
+    let gflop = 6.0 * (forward_macs(&model, TOKENS)? * args.batch_size) as f64 / 1e9;
     let mut step = || train_step(&model, &data, &tcfg, &mut main, &mut inverse, &mut rng);
     for _ in 0..args.warmup {
         step()?;
@@ -97,7 +130,7 @@ fn time_config(name: &str, args: &BenchTrainArgs) -> anyhow::Result<(usize, f64)
         step()?;
         times.push(t.elapsed().as_secs_f64() * 1e3);
     }
-    Ok((parameters, median(times)))
+    Ok((parameters, median(times), gflop))
 }
 
 /// Times every config and prints one table row each.
@@ -107,13 +140,20 @@ pub fn run(args: &BenchTrainArgs) -> anyhow::Result<()> {
         "sgemm {:.0} GFLOP/s on {} thread(s); batch {} on {} training thread(s), median of {} steps after {} untimed",
         p.sgemm_gflops, p.threads, args.batch_size, args.threads, args.steps, args.warmup
     );
-    println!("\n| config | parameters | ms / step | steps / hour |\n|---|---|---|---|");
+    println!(
+        "\n| config | parameters | ms / step | steps / hour | GFLOP / step | GFLOP/s | × floor |\n\
+         |---|---|---|---|---|---|---|"
+    );
     for name in &args.configs {
-        let (parameters, ms) = time_config(name, args)?;
+        let (parameters, ms, gflop) = time_config(name, args)?;
+        // The floor: the counted FLOP at the probe's one-thread sgemm rate on every thread.
+        let floor_ms = gflop / (p.sgemm_gflops * args.threads as f64) * 1e3;
         println!(
-            "| {name} | {:.2} M | {ms:.1} | {:.0} |",
+            "| {name} | {:.2} M | {ms:.1} | {:.0} | {gflop:.2} | {:.1} | {:.1} |",
             parameters as f64 / 1e6,
-            3.6e6 / ms
+            3.6e6 / ms,
+            gflop / ms * 1e3,
+            ms / floor_ms
         );
     }
     Ok(())

@@ -109,6 +109,20 @@ impl ModelConfig {
         );
         ensure!(self.action_dim > 0, "model.action_dim must be positive");
         ensure!(
+            self.unet.observation_history < self.skill_predictor.context,
+            "model.unet.observation_history must be below model.skill_predictor.context = {} \
+             (the latents an episode keeps), got {}",
+            self.skill_predictor.context,
+            self.unet.observation_history
+        );
+        ensure!(
+            self.inverse_dynamics.history < self.skill_predictor.context,
+            "model.inverse_dynamics.history must be below model.skill_predictor.context = {} (the \
+             latents an episode keeps), got {}",
+            self.skill_predictor.context,
+            self.inverse_dynamics.history
+        );
+        ensure!(
             self.action_low.len() == self.action_dim && self.action_high.len() == self.action_dim,
             "model.action_low/action_high must have action_dim = {} values",
             self.action_dim

@@ -1,7 +1,11 @@
 //! Inverse dynamics Ψ: the action that takes latent s_t to s_{t+1}.
 //!
-//! `[s_t, (s_{t+1} − s_t)/m] (B, 2·latent_dim) → MLP(ReLU) → a_t (B, action_dim)`, normalised
-//! units; the displacement is scaled like the planner's plans (`normalizer.delta`).
+//! `[s_t, past, (s_{t+1} − s_t)/m] (B, (2 + k)·latent_dim) → MLP(ReLU) → a_t (B, action_dim)`,
+//! normalised units; displacements are scaled like the planner's plans (`normalizer.delta`).
+//! `past` holds the last k observed steps `(s_{t−j+1} − s_{t−j})/m`, j = 1..k (`history`; 0 in
+//! the paper). Why: where the commanded position runs ahead of the body (LOReL-style's mocap
+//! target, which the hand follows over ~6 steps), the action that made a transition depends on
+//! motion the current latent does not show; without it Ψ regresses towards the mean action.
 //! The paper writes Ψ([s̃_t, s̃_{t+1}], i_t) with i_t the current observation; our encoders make
 //! the latent the observation's own feature, so the planner closes the loop by feeding the
 //! *observed* current latent as s_t and the *planned* next latent as s_{t+1}.
@@ -18,6 +22,8 @@ pub struct InverseDynamicsConfig {
     pub hidden_dim: usize,
     /// Hidden layers.
     pub layers: usize,
+    /// Past observed displacements Ψ also reads (0: only s_t and the planned next latent).
+    pub history: usize,
 }
 
 impl Default for InverseDynamicsConfig {
@@ -25,6 +31,7 @@ impl Default for InverseDynamicsConfig {
         Self {
             hidden_dim: 256,
             layers: 2,
+            history: 0,
         }
     }
 }
@@ -43,7 +50,7 @@ impl InverseDynamics {
         cfg: &InverseDynamicsConfig,
         vb: VarBuilder,
     ) -> Result<Self> {
-        let mut dims = vec![2 * latent_dim];
+        let mut dims = vec![(2 + cfg.history) * latent_dim];
         dims.extend(std::iter::repeat_n(cfg.hidden_dim, cfg.layers));
         dims.push(action_dim);
         let layers = dims
@@ -54,9 +61,13 @@ impl InverseDynamics {
         Ok(Self { layers })
     }
 
-    /// `s (B, D)`, normalised displacement to the next latent `(B, D)` → `a (B, A)`.
-    pub fn forward(&self, s: &Tensor, s_next: &Tensor) -> Result<Tensor> {
-        let mut h = Tensor::cat(&[s, s_next], 1)?;
+    /// `s (B, D)`, the past displacements `(B, k·D)` (`None` when k = 0), normalised
+    /// displacement to the next latent `(B, D)` → `a (B, A)`.
+    pub fn forward(&self, s: &Tensor, past: Option<&Tensor>, s_next: &Tensor) -> Result<Tensor> {
+        let mut h = match past {
+            Some(p) => Tensor::cat(&[s, p, s_next], 1)?,
+            None => Tensor::cat(&[s, s_next], 1)?,
+        };
         for (i, layer) in self.layers.iter().enumerate() {
             h = layer.forward(&h)?;
             if i + 1 < self.layers.len() {
@@ -64,5 +75,46 @@ impl InverseDynamics {
             }
         }
         Ok(h)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::policy::params::ParamStore;
+    use candle_core::Device;
+
+    #[test]
+    fn the_past_is_an_input() -> Result<()> {
+        let store = ParamStore::new(3);
+        let cfg = InverseDynamicsConfig {
+            history: 2,
+            ..Default::default()
+        };
+        let psi = InverseDynamics::new(3, 2, &cfg, store.var_builder())?;
+        let s = Tensor::ones((1, 3), candle_core::DType::F32, &Device::Cpu)?;
+        let next = (&s * 0.5)?;
+        let a = psi.forward(
+            &s,
+            Some(&Tensor::zeros(
+                (1, 6),
+                candle_core::DType::F32,
+                &Device::Cpu,
+            )?),
+            &next,
+        )?;
+        let b = psi.forward(
+            &s,
+            Some(&Tensor::ones(
+                (1, 6),
+                candle_core::DType::F32,
+                &Device::Cpu,
+            )?),
+            &next,
+        )?;
+        assert_eq!(a.dims(), &[1, 2]);
+        let diff = (a - b)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(diff > 1e-4, "the past displacements must change the action");
+        Ok(())
     }
 }

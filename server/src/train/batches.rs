@@ -4,7 +4,8 @@
 //! sample is a window starting at step t: the skill predictor's context (the C latents up to t,
 //! pre-padded and masked), the H latents from t as scaled displacements from s_t (the last one
 //! repeated past the episode's end: a finished demonstration stays where it ended), and the
-//! instruction. Inverse dynamics trains on (s_t, scaled s_{t+1} − s_t) → a_t.
+//! instruction. Inverse dynamics trains on (s_t, the last k scaled displacements before t, scaled
+//! s_{t+1} − s_t) → a_t; steps before the episode's start repeat its first latent (at rest).
 
 use crate::policy::rng::Rng;
 use crate::policy::skill_predictor::SkillInputs;
@@ -51,8 +52,15 @@ pub struct Batch {
     pub skill: SkillInputs,
     /// Clean plans `(B, H, D)`: scaled displacements from the window's first latent.
     pub plans: Tensor,
+    /// What the U-Net's observation input reads besides the current latent: the last k scaled
+    /// displacements before each window's current latent `(B, k·D)`, newest first (`None` when
+    /// k = 0).
+    pub window_past: Option<Tensor>,
     /// Current latents of the inverse-dynamics pairs `(B, D)`.
     pub inv_s: Tensor,
+    /// The last k scaled displacements before each pair's current latent `(B, k·D)`, newest
+    /// first (`None` when k = 0).
+    pub inv_past: Option<Tensor>,
     /// Scaled displacements to the next latents `(B, D)`.
     pub inv_next: Tensor,
     /// Target actions `(B, A)`.
@@ -122,8 +130,36 @@ impl LatentData {
         &ep.latents[t * self.latent_dim..(t + 1) * self.latent_dim]
     }
 
-    /// Draws `b` windows (and `b` inverse-dynamics pairs) for horizon `h` and context `c`.
-    pub fn sample(&self, b: usize, h: usize, c: usize, rng: &mut Rng) -> Result<Batch> {
+    /// `(s_{t−j+1} − s_{t−j}) / m` for j = 1..=k, newest first, clamped at the episode's start.
+    fn past_displacements(&self, e: usize, t: usize, k: usize) -> Vec<f32> {
+        let mut out = Vec::with_capacity(k * self.latent_dim);
+        for j in 1..=k {
+            let (a, b) = (
+                self.latent(e, (t + 1).saturating_sub(j)),
+                self.latent(e, t.saturating_sub(j)),
+            );
+            out.extend(
+                a.iter()
+                    .zip(b)
+                    .zip(&self.delta_scale)
+                    .map(|((x, y), m)| (x - y) / m),
+            );
+        }
+        out
+    }
+
+    /// Draws `b` windows (with `past.0` displacements each for the U-Net) and `b`
+    /// inverse-dynamics pairs (with `past.1`) for horizon `h` and context `c`.
+    pub fn sample(
+        &self,
+        b: usize,
+        h: usize,
+        c: usize,
+        past: (usize, usize),
+        rng: &mut Rng,
+    ) -> Result<Batch> {
+        let (window_past, past) = past;
+        let mut wback = Vec::new();
         let dev = Device::Cpu;
         let (d, a) = (self.latent_dim, self.action_dim);
         let (mut ctx, mut cmask, mut ts, mut plans, mut inst, mut wact) = (
@@ -154,13 +190,15 @@ impl LatentData {
             for k in 0..h {
                 plans.extend(self.displacement(e, t, k));
             }
+            wback.extend(self.past_displacements(e, t, window_past));
             inst.push(self.episodes[e].instruction as u32);
             wact.extend_from_slice(&self.episodes[e].actions[t * a..(t + 1) * a]);
         }
-        let (mut s0, mut s1, mut act) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut s0, mut s1, mut act, mut back) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for _ in 0..b {
             let (e, t) = self.windows[rng.below(self.windows.len())];
             s0.extend_from_slice(self.latent(e, t));
+            back.extend(self.past_displacements(e, t, past));
             s1.extend(self.displacement(e, t, 1));
             act.extend_from_slice(&self.episodes[e].actions[t * a..(t + 1) * a]);
         }
@@ -174,7 +212,15 @@ impl LatentData {
                 timesteps: Tensor::from_vec(ts, (b, c), &dev)?,
             },
             plans: Tensor::from_vec(plans, (b, h, d), &dev)?,
+            window_past: match window_past {
+                0 => None,
+                k => Some(Tensor::from_vec(wback, (b, k * d), &dev)?),
+            },
             inv_s: Tensor::from_vec(s0, (b, d), &dev)?,
+            inv_past: match past {
+                0 => None,
+                k => Some(Tensor::from_vec(back, (b, k * d), &dev)?),
+            },
             inv_next: Tensor::from_vec(s1, (b, d), &dev)?,
             inv_actions: Tensor::from_vec(act, (b, a), &dev)?,
             window_actions: Tensor::from_vec(wact, (b, a), &dev)?,

@@ -88,13 +88,18 @@ fn shard_step(
         }
         Condition::Language(mlp) => (mlp.forward(&batch.skill)?, None, None),
     };
+    let current = batch.skill.current()?;
+    let obs = match &batch.window_past {
+        Some(past) => Tensor::cat(&[&current, past], 1)?,
+        None => current,
+    };
     let diff = diffusion::training_loss(
         unet,
         &model.schedule,
         &model.cfg.diffusion,
         &batch.plans,
         &cond,
-        &batch.skill.current()?,
+        &obs,
         rng,
     )?;
     let mut loss = (&diff * tcfg.diffusion_loss_weight)?;
@@ -105,7 +110,7 @@ fn shard_step(
     }
     let main = loss.backward()?;
     // 2. inverse dynamics on ground-truth transitions
-    let pred = inverse_dynamics.forward(&batch.inv_s, &batch.inv_next)?;
+    let pred = inverse_dynamics.forward(&batch.inv_s, batch.inv_past.as_ref(), &batch.inv_next)?;
     let inv = (pred - &batch.inv_actions)?.sqr()?.mean_all()?;
     Ok(ShardOut {
         main,
@@ -142,23 +147,39 @@ fn run_shards(
         .map(|&(s, n)| batch.rows(s, n))
         .collect::<candle_core::Result<Vec<_>>>()?;
     let mut rngs: Vec<Rng> = shards.iter().map(|_| rng.fork()).collect();
-    let (first_rng, other_rngs) = rngs.split_first_mut().expect("at least one shard");
-    let outs = std::thread::scope(|scope| {
-        let others: Vec<_> = shards[1..]
-            .iter()
-            .zip(other_rngs)
-            .map(|(shard, r)| scope.spawn(move || shard_step(model, shard, tcfg, r)))
-            .collect();
-        let first = shard_step(model, &shards[0], tcfg, first_rng);
-        std::iter::once(first)
-            .chain(others.into_iter().map(|h| {
-                h.join()
-                    .unwrap_or_else(|panic| std::panic::resume_unwind(panic))
-            }))
-            .collect::<anyhow::Result<Vec<_>>>()
-    })?;
+    let mut outs: Vec<Option<anyhow::Result<ShardOut>>> = shards.iter().map(|_| None).collect();
+    workers(shards.len())?.scope(|scope| {
+        for ((shard, r), out) in shards.iter().zip(rngs.iter_mut()).zip(outs.iter_mut()) {
+            scope.spawn(move |_| *out = Some(shard_step(model, shard, tcfg, r)));
+        }
+    });
+    let outs = outs
+        .into_iter()
+        .map(|o| o.expect("every shard ran"))
+        .collect::<anyhow::Result<Vec<_>>>()?;
     let weights = ranges.iter().map(|r| r.1 as f64 / b as f64).collect();
     Ok((outs, weights))
+}
+
+/// A pool of `n` threads that lives as long as the process: fresh threads every step would each
+/// start with an empty allocator heap, and a step's buffers are faulted in again.
+fn workers(n: usize) -> anyhow::Result<&'static rayon::ThreadPool> {
+    static POOLS: std::sync::Mutex<Vec<(usize, &'static rayon::ThreadPool)>> =
+        std::sync::Mutex::new(Vec::new());
+    let mut pools = POOLS
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner());
+    if let Some((_, pool)) = pools.iter().find(|(k, _)| *k == n) {
+        return Ok(pool);
+    }
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(n)
+        .thread_name(|i| format!("train-shard-{i}"))
+        .build()
+        .map_err(|e| anyhow::anyhow!("cannot start {n} training threads: {e}"))?;
+    let pool: &'static rayon::ThreadPool = Box::leak(Box::new(pool));
+    pools.push((n, pool));
+    Ok(pool)
 }
 
 /// One optimiser step of both optimisers on a fresh batch (what `bench-train` times).
@@ -175,6 +196,7 @@ pub fn train_step(
         tcfg.batch_size,
         cfg.horizon,
         cfg.skill_predictor.context,
+        (cfg.unet.observation_history, cfg.inverse_dynamics.history),
         rng,
     )?;
     if let Policy::Flat(mlp) = &model.policy {

@@ -85,6 +85,19 @@ impl LowLevel<'_> {
         // Plans are displacements from the current latent: index 0 is inpainted with zero; the
         // U-Net reads the current latent itself (`unet.observation`).
         let cur = Tensor::zeros((replan.len(), d), DType::F32, &Device::Cpu)?;
+        let k = model.cfg.unet.observation_history;
+        let obs = match k {
+            0 => si.current()?,
+            k => {
+                let delta = model.delta_norm.limits()?;
+                let past: Vec<f32> = replan
+                    .iter()
+                    .flat_map(|&i| states[i].past_displacements(k, &delta))
+                    .collect();
+                let past = Tensor::from_vec(past, (replan.len(), k * d), &Device::Cpu)?;
+                Tensor::cat(&[&si.current()?, &past], 1)?
+            }
+        };
         let mut rngs: Vec<Rng> = replan.iter().map(|&i| states[i].rng.clone()).collect();
         let plans = {
             let mut refs: Vec<&mut Rng> = rngs.iter_mut().collect();
@@ -96,7 +109,7 @@ impl LowLevel<'_> {
                 },
                 sampler,
                 condition,
-                &si.current()?,
+                &obs,
                 &cur,
                 model.cfg.horizon,
                 &mut refs,
@@ -126,8 +139,8 @@ impl LowLevel<'_> {
         Ok(())
     }
 
-    /// Acts closed-loop for every episode: Ψ(observed s_t, normalised displacement to the next
-    /// planned latent).
+    /// Acts closed-loop for every episode: Ψ(observed s_t, its last k observed displacements,
+    /// normalised displacement to the next planned latent).
     fn act(
         &self,
         model: &SkillDiffuser,
@@ -136,8 +149,11 @@ impl LowLevel<'_> {
     ) -> Result<Vec<Vec<f32>>> {
         let (h, d) = (model.cfg.horizon, model.cfg.observation.latent_dim());
         let delta_limits = model.delta_norm.limits()?;
+        let k = model.cfg.inverse_dynamics.history;
         let mut next = Vec::with_capacity(states.len() * d);
+        let mut past = Vec::with_capacity(states.len() * k * d);
         for (s, z) in states.iter().zip(latents) {
+            past.extend(s.past_displacements(k, &delta_limits));
             let p = s
                 .plan
                 .as_ref()
@@ -153,8 +169,12 @@ impl LowLevel<'_> {
         let b = states.len();
         let cur = Tensor::from_vec(latents.concat(), (b, d), &Device::Cpu)?;
         let next = Tensor::from_vec(next, (b, d), &Device::Cpu)?;
+        let past = match k {
+            0 => None,
+            k => Some(Tensor::from_vec(past, (b, k * d), &Device::Cpu)?),
+        };
         self.inverse_dynamics
-            .forward(&cur, &next)?
+            .forward(&cur, past.as_ref(), &next)?
             .to_dtype(DType::F32)?
             .to_vec2::<f32>()
     }

@@ -63,6 +63,19 @@ impl EpisodeState {
         }
     }
 
+    /// The last `k` observed displacements `(s_{t−j+1} − s_{t−j})`, normalised by `delta`, newest
+    /// first; before the episode's first observation it was at rest (as in training).
+    fn past_displacements(&self, k: usize, delta: &crate::policy::normalizer::Limits) -> Vec<f32> {
+        let n = self.history.len();
+        let at = |back: usize| &self.history[n - 1 - back.min(n - 1)].1;
+        (1..=k)
+            .flat_map(|j| {
+                let diff: Vec<f32> = at(j - 1).iter().zip(at(j)).map(|(a, b)| a - b).collect();
+                delta.normalize(&diff)
+            })
+            .collect()
+    }
+
     /// Re-seeds the episode's noise stream from the next replan on.
     pub fn reseed(&mut self, seed: u64) {
         self.seed = seed;
@@ -339,4 +352,31 @@ fn replan_flags(b: usize, replan: &[usize]) -> Vec<bool> {
     let mut f = vec![false; b];
     replan.iter().for_each(|&i| f[i] = true);
     f
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::policy::normalizer::Limits;
+
+    #[test]
+    fn past_displacements_are_newest_first_and_at_rest_before_the_start() {
+        let delta = Limits {
+            lo: vec![-0.5, -2.0],
+            hi: vec![0.5, 2.0],
+        };
+        let mut s = EpisodeState::new(0);
+        s.history.push_back((0, vec![0.0, 0.0]));
+        assert_eq!(s.past_displacements(2, &delta), vec![0.0; 4]);
+        s.history.push_back((1, vec![0.1, 1.0]));
+        s.history.push_back((2, vec![0.3, 0.0]));
+        let got = s.past_displacements(3, &delta);
+        // (s2 − s1)/m, (s1 − s0)/m, then at rest before step 0
+        let want = [0.4, -0.5, 0.2, 0.5, 0.0, 0.0];
+        assert!(
+            got.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-6),
+            "{got:?}"
+        );
+        assert!(s.past_displacements(0, &delta).is_empty());
+    }
 }

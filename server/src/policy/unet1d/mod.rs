@@ -31,6 +31,10 @@ pub struct UNetConfig {
     pub groups: usize,
     /// How the network sees the current observation's latent.
     pub observation: ObservationInput,
+    /// Past observed displacements the observation embedding also reads (0: the current latent
+    /// only; `embedding` only). The latent carries positions, not velocities; where the body lags
+    /// its command, where it goes next depends on how it has been moving.
+    pub observation_history: usize,
 }
 
 /// How the U-Net sees the current latent. Plans are displacements from it (index 0 is always
@@ -56,6 +60,7 @@ impl Default for UNetConfig {
             kernel_size: 5,
             groups: 8,
             observation: ObservationInput::default(),
+            observation_history: 0,
         }
     }
 }
@@ -68,6 +73,9 @@ impl UNetConfig {
             candle_core::bail!(
                 "unet: horizon {horizon} must be divisible by 2^(levels-1) = {down}"
             );
+        }
+        if self.observation_history > 0 && self.observation != ObservationInput::Embedding {
+            candle_core::bail!("unet: observation_history needs observation \"embedding\"");
         }
         if self.kernel_size.is_multiple_of(2) {
             candle_core::bail!("unet: kernel_size must be odd, got {}", self.kernel_size);
@@ -236,7 +244,12 @@ impl TemporalUnet {
         let (obs_mlp, emb_dim, in_dim) = match cfg.observation {
             ObservationInput::None => (None, 2 * dim, transition_dim),
             ObservationInput::Embedding => (
-                Some(Mlp2::new(transition_dim, dim * 4, dim, vb.pp("obs_mlp"))?),
+                Some(Mlp2::new(
+                    (1 + cfg.observation_history) * transition_dim,
+                    dim * 4,
+                    dim,
+                    vb.pp("obs_mlp"),
+                )?),
                 3 * dim,
                 transition_dim,
             ),
@@ -292,7 +305,8 @@ impl TemporalUnet {
     }
 
     /// `x (B, H, D)`, `t (B,)` u32 step indices, `cond (B, cond_dim)`, `cond_mask (B, 1)`,
-    /// the current latent `obs (B, D)` → `(B, H, D)`.
+    /// the current latent `obs (B, D)` — followed by its `observation_history` past displacements,
+    /// `(B, (1 + k)·D)`, for `embedding` — → `(B, H, D)`.
     pub fn forward(
         &self,
         x: &Tensor,
