@@ -36,7 +36,7 @@ RUNS = {"images": [
     ("mt10", "mt10-state-flat-bc", "flat BC"),
     ("mt10", "mt10-ref-random", "random policy"),
     ("mt10", "mt10-ref-expert", "scripted experts"),
-    ("lorel", "lorel-state", "SkillDiffuser (language skip, dead-code restarts)"),
+    ("lorel", "lorel-state", "SkillDiffuser (language skip, dead-code restarts, guidance 2.0)"),
     ("lorel", "lorel-state-cosine", "SkillDiffuser, cosine LR decay (not shipped)"),
     ("lorel", "lorel-state-lang-diffuser", "Lang Diffuser"),
     ("lorel", "lorel-state-lang-diffuser-cosine", "Lang Diffuser, cosine LR decay"),
