@@ -8,7 +8,7 @@ mod common;
 use skilldiffuser::policy::checkpoint;
 use skilldiffuser::policy::planner::{EpisodeState, Observation, StepInput, plan_step};
 use skilldiffuser::policy::{Sampler, SkillDiffuser};
-use skilldiffuser::train::{TrainJob, train};
+use skilldiffuser::train::train;
 use std::path::{Path, PathBuf};
 
 const HISTORY: &str = r#"{"inverse_dynamics": {"hidden_dim": 64, "history": 2},
@@ -30,17 +30,11 @@ fn config(dir: &Path, steps: u64, threads: usize) -> PathBuf {
 }
 
 fn run(data: &Path, cfg: Option<PathBuf>, out: &Path, resume: bool, steps: Option<u64>) {
-    let job = TrainJob {
-        data: data.into(),
-        config: cfg,
-        out: out.into(),
-        resume,
-        steps,
-        threads: None,
-        quiet: true,
-        image_encoder: None,
-    };
-    train(&job, &common::encoder()).expect("training");
+    train(
+        &common::job(data, cfg, out, resume, steps),
+        &common::encoder(),
+    )
+    .expect("training");
 }
 
 fn weights(dir: &Path) -> Vec<u8> {

@@ -2,7 +2,8 @@
 
 mod common;
 
-use skilldiffuser::train::{TrainJob, train};
+use common::job;
+use skilldiffuser::train::train;
 use std::path::Path;
 
 fn config(dir: &Path, steps: u64, extra_model: &str) -> std::path::PathBuf {
@@ -19,25 +20,6 @@ fn config(dir: &Path, steps: u64, extra_model: &str) -> std::path::PathBuf {
     let p = dir.join(format!("config-{steps}-{}.json", extra_model.len()));
     std::fs::write(&p, v.to_string()).unwrap();
     p
-}
-
-fn job(
-    data: &Path,
-    cfg: Option<std::path::PathBuf>,
-    out: &Path,
-    resume: bool,
-    steps: Option<u64>,
-) -> TrainJob {
-    TrainJob {
-        data: data.into(),
-        config: cfg,
-        out: out.into(),
-        resume,
-        steps,
-        threads: None,
-        quiet: true,
-        image_encoder: None,
-    }
 }
 
 #[test]

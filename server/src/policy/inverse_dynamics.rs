@@ -94,24 +94,11 @@ mod tests {
         let psi = InverseDynamics::new(3, 2, &cfg, store.var_builder())?;
         let s = Tensor::ones((1, 3), candle_core::DType::F32, &Device::Cpu)?;
         let next = (&s * 0.5)?;
-        let a = psi.forward(
-            &s,
-            Some(&Tensor::zeros(
-                (1, 6),
-                candle_core::DType::F32,
-                &Device::Cpu,
-            )?),
-            &next,
-        )?;
-        let b = psi.forward(
-            &s,
-            Some(&Tensor::ones(
-                (1, 6),
-                candle_core::DType::F32,
-                &Device::Cpu,
-            )?),
-            &next,
-        )?;
+        let act = |past: f32| -> Result<Tensor> {
+            let past = Tensor::full(past, (1, 6), &Device::Cpu)?;
+            psi.forward(&s, Some(&past), &next)
+        };
+        let (a, b) = (act(0.0)?, act(1.0)?);
         assert_eq!(a.dims(), &[1, 2]);
         let diff = (a - b)?.abs()?.max_all()?.to_scalar::<f32>()?;
         assert!(diff > 1e-4, "the past displacements must change the action");

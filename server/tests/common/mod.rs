@@ -25,22 +25,32 @@ pub fn train_left_right(
     train_on(dir, name, config, data)
 }
 
+/// A quiet training job on `data` into `out` (`cfg`: a config file; `steps`: the override).
+pub fn job(
+    data: &Path,
+    cfg: Option<PathBuf>,
+    out: &Path,
+    resume: bool,
+    steps: Option<u64>,
+) -> TrainJob {
+    TrainJob {
+        data: data.into(),
+        config: cfg,
+        out: out.into(),
+        resume,
+        steps,
+        threads: None,
+        quiet: true,
+        image_encoder: None,
+    }
+}
+
 /// Trains `config` (JSON) on the dataset in `data` into `dir/name`; returns the checkpoint.
 pub fn train_on(dir: &Path, name: &str, config: &str, data: PathBuf) -> PathBuf {
     let cfg = dir.join(format!("{name}-config.json"));
     std::fs::write(&cfg, config).unwrap();
     let out = dir.join(name);
-    let job = TrainJob {
-        data,
-        config: Some(cfg),
-        out: out.clone(),
-        resume: false,
-        steps: None,
-        threads: None,
-        quiet: true,
-        image_encoder: None,
-    };
-    let summary = train(&job, &encoder()).expect("training");
+    let summary = train(&job(&data, Some(cfg), &out, false, None), &encoder()).expect("training");
     eprintln!(
         "trained {name}: {} steps in {:.1}s: {:?}",
         summary.steps, summary.seconds, summary.last
