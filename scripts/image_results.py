@@ -37,16 +37,20 @@ RUNS = {"images": [
     ("mt10", "mt10-ref-random", "random policy"),
     ("mt10", "mt10-ref-expert", "scripted experts"),
     ("lorel", "lorel-state", "SkillDiffuser (language skip, dead-code restarts, guidance 2.0)"),
-    ("lorel", "lorel-state-cosine", "SkillDiffuser, cosine LR decay (not shipped)"),
     ("lorel", "lorel-state-lang-diffuser", "Lang Diffuser"),
-    ("lorel", "lorel-state-lang-diffuser-cosine", "Lang Diffuser, cosine LR decay"),
     ("lorel", "lorel-state-flat-bc", "flat BC"),
+    # The same play episodes without the hand target in the state (docs/lorel.md), shipped before it.
+    ("lorel", "lorel-state-12d", "SkillDiffuser, 12-d state (no hand target)"),
+    ("lorel", "lorel-state-cosine", "SkillDiffuser, 12-d state, cosine LR decay (not shipped)"),
+    ("lorel", "lorel-state-12d-lang-diffuser", "Lang Diffuser, 12-d state"),
+    ("lorel", "lorel-state-lang-diffuser-cosine", "Lang Diffuser, 12-d state, cosine LR decay"),
+    ("lorel", "lorel-state-12d-flat-bc", "flat BC, 12-d state"),
     ("lorel", "lorel-ref-random", "random policy"),
     ("lorel", "lorel-ref-expert", "scripted experts"),
 ]}
 TITLE = {"images": "visual-only", "state": "state observations"}
 # Where each LOReL run's composition results are (default: ``<run>-compose``).
-COMPOSE = {"lorel-state": "lorel-state-compose"}
+COMPOSE: dict[str, str] = {}
 # The paper's visual-only results (Tables 1-3): MT10 average; LOReL task-wise, rephrasal-wise, compositions.
 PAPER = {
     "mt10": {"SkillDiffuser": 23.3, "Lang Diffuser": 16.7, "LISA": 13.8, "Flat R3M": 13.3},

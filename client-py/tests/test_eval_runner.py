@@ -89,7 +89,7 @@ def test_progress_on_a_terminal():
     p = Progress(2, "eval", stream=out)
     p.update(True)
     p.close()
-    assert p.bar is not None and "\r" in out.getvalue() and "success=1/1" in out.getvalue()
+    assert p.bar is not None and "\r" in out.getvalue() and "successes=1/1" in out.getvalue()
 
 
 def test_ray_matches_the_process_pool(tmp_path):

@@ -11,6 +11,7 @@ from safetensors.numpy import load_file
 
 from skilldiffuser_client import cli
 from skilldiffuser_client.collect_lorel import LorelCollectConfig, collect_lorel, label_statistics
+from skilldiffuser_client.envs.lorel import STATE_DIM
 from skilldiffuser_client.envs.lorel_phrasings import EVALUATION_ONLY_WORDS, PHRASINGS
 from skilldiffuser_client.envs.lorel_tasks import BY_PHRASE, motions_between
 
@@ -25,17 +26,21 @@ def test_labels_match_the_states(tmp_path, capsys):
     rc = cli.collect_main(["lorel", "--out", str(tmp_path / "d"), "--episodes", "40", "--workers", "1",
                            "--bias", "0.5"])
     assert rc == 0
-    printed = capsys.readouterr().out
+    captured = capsys.readouterr()
+    printed = captured.out
     assert "open drawer" in printed and "dropped" in printed
+    assert re.search(r"^collect lorel: 40/40 episodes, \d+ kept", captured.err, re.M)  # lines, not a bar
+    assert "\r" not in captured.err
     m, eps = _load(tmp_path / "d")
-    assert m["suite"] == "lorel" and m["observation"] == {"kind": "state", "shape": [12], "dtype": "float32"}
+    assert m["suite"] == "lorel"
+    assert m["observation"] == {"kind": "state", "shape": [STATE_DIM], "dtype": "float32"}
     assert m["action"]["low"] == [-1.0] * 4 and m["action"]["high"] == [1.0] * 4
     assert 0 < len(eps) <= 40
     assert f"kept {len(eps)} of 40 episodes" in printed
     for e, t in eps:
         obs, act, states = t[f"{e['key']}.observations"], t[f"{e['key']}.actions"], t[f"{e['key']}.states"]
         assert e["success"] is True and e["length"] == 20
-        assert obs.shape == (20, 12) and act.shape == (20, 4) and states.shape == (21, 12)
+        assert obs.shape == (20, STATE_DIM) and act.shape == (20, 4) and states.shape == (21, STATE_DIM)
         np.testing.assert_array_equal(obs, states[:20])  # observation t is the state before action t
         assert np.all(np.abs(act) <= 1.0)
         moved = [m.phrase for m in motions_between(states[0], states[-1])]
@@ -68,7 +73,7 @@ def test_image_dataset(tmp_path):
         obs = t[f"{e['key']}.observations"]
         assert obs.dtype == np.uint8 and obs.shape == (20, 64, 64, 3)
         assert not np.array_equal(obs[0], obs[-1])  # the arm moved
-        assert t[f"{e['key']}.states"].shape == (21, 12)
+        assert t[f"{e['key']}.states"].shape == (21, STATE_DIM)
 
 
 def test_varied_phrasings_keep_the_episodes_and_the_evaluation_words_unseen(tmp_path):

@@ -17,6 +17,7 @@ from skilldiffuser_client.envs.lorel import (
     MUG_SLICES,
     STATE_DIM,
     STATE_LAYOUT,
+    TARGET,
     LorelEnv,
 )
 from skilldiffuser_client.envs.lorel_scene import (
@@ -72,7 +73,7 @@ def test_model_tweaks():
 def test_state_layout(env):
     obs, state = env.reset(0)
     assert obs.shape == (STATE_DIM,) == env.observation_shape and obs.dtype == np.float32
-    assert len(STATE_LAYOUT) == STATE_DIM == 12
+    assert len(STATE_LAYOUT) == STATE_DIM == 15
     d = env.data
     q = {n: d.qpos[env.model.joint(n).qposadr[0]] for n in ("goal_slidey", "knob_Joint_1", "black_mug_x",
                                                              "black_mug_y", "white_mug_x", "white_mug_y")}
@@ -81,6 +82,18 @@ def test_state_layout(env):
         assert state[sl][:2] == pytest.approx([q[f"{name}_x"], q[f"{name}_y"]], abs=1e-6)
     np.testing.assert_allclose(state[:3], d.body("hand").xpos, atol=1e-6)
     assert 0.9 <= state[3] <= 1.0  # reset leaves the gripper open
+    np.testing.assert_allclose(state[TARGET], d.mocap_pos[0], atol=1e-6)
+
+
+def test_target_is_the_commanded_position(env):
+    """The target moves by ACTION_SCALE × action at once (clipped to the hand box); the hand lags."""
+    _, s0 = env.reset(3)
+    s1 = env.step(np.array([0.5, 0.0, 0.0, 0.0])).state
+    assert s1[TARGET] == pytest.approx(s0[TARGET] + [0.5 * ACTION_SCALE, 0, 0], abs=1e-6)
+    assert 0 < s1[0] - s0[0] < 0.5 * 0.5 * ACTION_SCALE  # the hand has not caught up
+    for _ in range(4):
+        s = env.step(np.array([1.0, 0.0, 0.0, 0.0])).state
+    assert s[TARGET][0] == pytest.approx(HAND_HIGH[0])
 
 
 def test_reset_ranges(env):
@@ -198,7 +211,7 @@ def test_image_observations():
         assert obs.shape == (64, 64, 3) == e.observation_shape and obs.dtype == np.uint8
         assert len(np.unique(obs.reshape(-1, 3), axis=0)) > 50
         assert e.render(96).shape == (96, 96, 3)
-        assert state.shape == (12,)
+        assert state.shape == (STATE_DIM,)
     finally:
         e.close()
     with pytest.raises(ValueError, match="observation"):

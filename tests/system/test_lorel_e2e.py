@@ -9,6 +9,7 @@ import pytest
 
 from skilldiffuser_client import cli
 from skilldiffuser_client.client import PolicyInfo
+from skilldiffuser_client.envs.lorel import STATE_DIM
 from skilldiffuser_client.envs.lorel_tasks import BY_PHRASE
 from skilldiffuser_client.eval_common import check_observation
 
@@ -25,7 +26,7 @@ def lorel_state(binary, tiny_config, tmp_path_factory, run_command, serve):
                  "--quiet"])
     cfg = json.loads((tmp / "model" / "config.json").read_text())
     assert cfg["data"]["suite"] == "lorel"
-    assert cfg["data"]["observation"] == {"kind": "state", "shape": [12], "dtype": "float32"}
+    assert cfg["data"]["observation"] == {"kind": "state", "shape": [STATE_DIM], "dtype": "float32"}
     with serve(binary, tmp / "model", tmp) as (address, _):
         yield address, cfg
 
@@ -89,15 +90,19 @@ def test_eval_lorel_image(binary, tiny_config, tmp_path_factory, run_command, se
 
 
 def test_other_models_are_refused():
-    """A model for MT10 (39-d states) or with other actions cannot be evaluated on LOReL."""
+    """A model for MT10 (39-d states), for the 12-d LOReL-style state before the hand target, or with
+    other actions cannot be evaluated on LOReL."""
     def info(kind, shape, action_dim=4):
         return PolicyInfo(model_id="m", checkpoint_sha256="0" * 64, observation_kind=kind,
                           observation_shape=shape, action_dim=action_dim, action_low=None, action_high=None,
                           horizon=4, replan_every=3, num_skills=8, training_instructions=[], raw=None)
 
-    assert check_observation(info("state", (12,)), "a", "LOReL", (12,), 4) == ("state", 64)
-    assert check_observation(info("image", (64, 64, 3)), "a", "LOReL", (12,), 4) == ("image", 64)
-    with pytest.raises(RuntimeError, match=r"LOReL states have shape \[12\]"):
-        check_observation(info("state", (39,)), "a", "LOReL", (12,), 4)
+    lorel = (STATE_DIM,)
+    assert check_observation(info("state", lorel), "a", "LOReL", lorel, 4) == ("state", 64)
+    assert check_observation(info("image", (64, 64, 3)), "a", "LOReL", lorel, 4) == ("image", 64)
+    with pytest.raises(RuntimeError, match=r"LOReL states have shape \[15\]"):
+        check_observation(info("state", (39,)), "a", "LOReL", lorel, 4)
+    with pytest.raises(RuntimeError, match=r"LOReL states have shape \[15\]"):  # before the hand target
+        check_observation(info("state", (12,)), "a", "LOReL", lorel, 4)
     with pytest.raises(RuntimeError, match="5-d actions; LOReL takes 4-d"):
-        check_observation(info("state", (12,), action_dim=5), "a", "LOReL", (12,), 4)
+        check_observation(info("state", lorel, action_dim=5), "a", "LOReL", lorel, 4)

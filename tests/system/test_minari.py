@@ -21,6 +21,7 @@ from minari.data_collector import EpisodeBuffer
 from skilldiffuser_client import cli, minari_io
 from skilldiffuser_client.dataset import DatasetWriter, Recorded, read_episodes, read_manifest
 from skilldiffuser_client.dataset_cli import dataset_main
+from skilldiffuser_client.envs.lorel import STATE_DIM
 from skilldiffuser_client.minari_io import minari_root
 
 
@@ -73,7 +74,7 @@ def test_lorel_state_round_trip(lorel_state: pathlib.Path, tmp_path: pathlib.Pat
     assert ds.storage.metadata["jpeg_encoding"] is False
     for stored, ep, meta in zip(read_episodes(lorel_state, m), ds.iterate_episodes(), metas, strict=True):
         np.testing.assert_array_equal(ep.observations, stored.tensors["states"])
-        assert ep.observations.shape == (21, 12) and ep.actions.shape == (20, 4)
+        assert ep.observations.shape == (21, STATE_DIM) and ep.actions.shape == (20, 4)
         assert meta["instruction"] == stored.meta["instruction"] and meta["task"] == stored.meta["task"]
         assert not meta["final_observation_repeated"]
         assert ep.rewards.tolist() == [0.0] * 19 + [1.0]
@@ -89,7 +90,7 @@ def test_lorel_image_round_trip(tmp_path: pathlib.Path) -> None:
     ds, metas = _minari_view(tmp_path / "minari", "lorel-image-v1")
     ep = ds[0]
     assert ep.observations["image"].shape == (21, 64, 64, 3) and ep.observations["image"].dtype == np.uint8
-    assert ep.observations["state"].shape == (21, 12)
+    assert ep.observations["state"].shape == (21, STATE_DIM)
     np.testing.assert_array_equal(ep.observations["image"][-1], ep.observations["image"][-2])
     assert metas[0]["final_observation_repeated"] and metas[0]["states_rows"] == 21
 

@@ -14,10 +14,10 @@ import pathlib
 from dataclasses import dataclass
 
 import numpy as np
-from tqdm import tqdm
 
 from .dataset import DatasetWriter, Recorded
 from .envs.metaworld import MT10_INSTRUCTIONS, MT10_TASKS, Mt10Env, make_mt10, scripted_expert
+from .progress import Progress
 
 
 @dataclass(frozen=True)
@@ -80,7 +80,7 @@ def collect_mt10(cfg: CollectConfig) -> dict[str, dict[str, int]]:
                            episodes_per_shard=200 if cfg.observation == "state" else 50)
     counts: dict[str, dict[str, int]] = {t: {"success": 0, "failed": 0, "steps": 0} for t in cfg.tasks}
     jobs = [(cfg, t) for t in cfg.tasks]
-    bar = tqdm(total=len(jobs) * cfg.episodes_per_task, desc="collect mt10", unit="ep")
+    bar = Progress(len(jobs) * cfg.episodes_per_task, "collect mt10")
     ctx = mp.get_context("spawn")
     with ctx.Pool(max(1, cfg.workers)) as pool:
         for episodes in pool.imap(_collect_task, jobs):  # in task order: a reproducible manifest
@@ -88,7 +88,7 @@ def collect_mt10(cfg: CollectConfig) -> dict[str, dict[str, int]]:
                 c = counts[rec.task]
                 c["success" if rec.success else "failed"] += 1
                 c["steps"] += len(rec.actions)
-                bar.update(1)
+                bar.update(rec.success)
                 if rec.success or not cfg.skip_failed:
                     writer.add(rec, extra={"states": states} if cfg.observation == "image" else None)
     bar.close()

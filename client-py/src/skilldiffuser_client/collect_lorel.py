@@ -34,13 +34,13 @@ from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
-from tqdm import tqdm
 
 from .dataset import DatasetWriter, Recorded
 from .envs.lorel import MAX_STEPS, STATE_DIM, LorelEnv
 from .envs.lorel_expert import Expert
 from .envs.lorel_phrasings import varied_phrase
 from .envs.lorel_tasks import MOTIONS, label, motions_between
+from .progress import Progress
 
 BIAS_NOISE = 0.2
 # Directed play favours the motions random play rarely makes: measured over 300 random episodes,
@@ -69,7 +69,7 @@ class LorelCollectConfig:
 
 def play_episode(env: LorelEnv, rng: np.random.Generator, biased: bool
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One 20-step play episode: (observations (20, …), actions (20, 4), states (21, 12)).
+    """One 20-step play episode: (observations (20, …), actions (20, 4), states (21, 15)).
 
     Biased: the waypoint expert of a random motion (drawn with :data:`BIAS_WEIGHTS`), with uniform
     noise of ±BIAS_NOISE on every action.
@@ -150,15 +150,14 @@ def collect_lorel(cfg: LorelCollectConfig) -> Collected:
                            episodes_per_shard=1000 if cfg.observation == "state" else 200)
     jobs = [(cfg, s, min(CHUNK, cfg.episodes - s)) for s in range(0, cfg.episodes, CHUNK)]
     kept: list[tuple[str, str]] = []
-    bar = tqdm(total=cfg.episodes, desc="collect lorel", unit="ep")
+    bar = Progress(cfg.episodes, "collect lorel", counted="kept")
 
     def take(chunk: list) -> None:
         for rec, states in chunk:
-            bar.update(1)
+            bar.update(rec is not None)
             if rec is not None:
                 writer.add(rec, extra={"states": states})
                 kept.append((rec.task, rec.instruction))
-        bar.set_postfix(kept=len(kept))
 
     try:
         if cfg.workers <= 1:

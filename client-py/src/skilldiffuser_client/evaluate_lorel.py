@@ -17,7 +17,7 @@ evaluation initialisation (:mod:`.envs.lorel_tasks`) drawn from ``default_rng([1
 ``s·100000 + k·1000 + r``: every phrasing of a task sees the same starts and the same noise, and a
 run is deterministic per (seed, instruction, repeat). An episode ends at the first step where all
 of the task's motions hold (LOReL's ``done = success``) or after ``max_steps``. The observation is
-what the served model expects: the 12-d state or a square RGB image of its size.
+what the served model expects: the 15-d state or a square RGB image of its size.
 
 ``policy`` (:data:`.eval_common.POLICIES`): ``server`` (the model at ``server``), or a reference
 run through the same protocol, code path and outputs without a server: ``expert`` (the scripted

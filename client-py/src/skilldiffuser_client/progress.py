@@ -1,6 +1,6 @@
-"""Progress of an evaluation, shaped for where it goes: a live tqdm bar on a terminal; otherwise
-(a log file, a pipe, CI) one plain line every ``every_s`` seconds and a last one at the end — a bar
-redrawn with carriage returns would write hundreds of frames into a file.
+"""Progress of an evaluation or a collection, shaped for where it goes: a live tqdm bar on a
+terminal; otherwise (a log file, a pipe, CI) one plain line every ``every_s`` seconds and a last one
+at the end — a bar redrawn with carriage returns would write hundreds of frames into a file.
 """
 
 from __future__ import annotations
@@ -15,23 +15,25 @@ EVERY_S = 10.0  # seconds between plain progress lines
 
 
 class Progress:
-    """Episodes done and successes so far, to ``stream`` (stderr by default)."""
+    """Episodes done and how many of them counted (``counted``: successes, kept episodes, …) so far,
+    to ``stream`` (stderr by default)."""
 
-    def __init__(self, total: int, desc: str, stream: TextIO | None = None, every_s: float = EVERY_S):
-        self.total, self.desc, self.every_s = total, desc, every_s
+    def __init__(self, total: int, desc: str, stream: TextIO | None = None, every_s: float = EVERY_S,
+                 counted: str = "successes"):
+        self.total, self.desc, self.every_s, self.counted = total, desc, every_s, counted
         self.stream = stream or sys.stderr
         self.done = self.successes = 0
         self.start = self.last = time.monotonic()
         isatty = getattr(self.stream, "isatty", None)
         self.bar = tqdm(total=total, desc=desc, unit="ep", file=self.stream) if isatty and isatty() else None
 
-    def update(self, success: bool) -> None:
-        """One more episode done."""
+    def update(self, counts: bool) -> None:
+        """One more episode done; ``counts``: it is one of the counted (a success, a kept episode)."""
         self.done += 1
-        self.successes += bool(success)
+        self.successes += bool(counts)
         if self.bar is not None:
             self.bar.update(1)
-            self.bar.set_postfix(success=f"{self.successes}/{self.done}")
+            self.bar.set_postfix({self.counted: f"{self.successes}/{self.done}"})
             return
         now = time.monotonic()
         if now - self.last >= self.every_s or self.done == self.total:
@@ -45,7 +47,7 @@ class Progress:
         left = ""
         if rate > 0 and self.done < self.total:
             left = f", ~{(self.total - self.done) / rate:.0f} s left"
-        return (f"{self.desc}: {self.done}/{self.total} episodes, {self.successes} successes, "
+        return (f"{self.desc}: {self.done}/{self.total} episodes, {self.successes} {self.counted}, "
                 f"{rate:.1f} ep/s, {elapsed:.0f} s elapsed{left}")
 
     def close(self) -> None:

@@ -2,7 +2,7 @@
 
 The scene is :mod:`.lorel_scene`; the tasks, success predicates and labels are :mod:`.lorel_tasks`.
 
-Observations: the 12-d state below (float32), or a 64×64 RGB uint8 image (HWC) from the fixed
+Observations: the 15-d state below (float32), or a 64×64 RGB uint8 image (HWC) from the fixed
 ``lorel`` camera with the fast headless rendering settings.
 
 State layout (:data:`STATE_LAYOUT`)::
@@ -11,9 +11,12 @@ State layout (:data:`STATE_LAYOUT`)::
     3     gripper opening, 0 closed … 1 open    9:12  white mug xyz (m)
     4     drawer joint (m): 0 closed, −0.16 fully open (more negative = more open)
     5     faucet joint (rad): + = counterclockwise seen from above (= "left" in the image)
+    12:15 hand target xyz (m): the mocap position the hand is pulled toward
 
 The mugs slide on x/y joints as in LOReL, so their z is constant (kept so that the state names
-every object's position).
+every object's position). The hand target is our addition to LOReL's state: an action moves the
+target by up to 0.2 m, which the hand needs ~6 steps to follow, so without it the action that
+made a transition cannot be read off the transition (docs/lorel.md, "The hand target").
 
 Actions (4-d, in [−1, 1]): ``[dx, dy, dz, grip]``. As in LOReL the mocap target moves by
 ``0.2 m × clip(a[:3], −1, 1)`` per step and is clipped to the hand box
@@ -44,10 +47,11 @@ os.environ.setdefault("LP_NUM_THREADS", "1")
 
 STATE_LAYOUT = (
     ("hand_x", "hand_y", "hand_z", "gripper", "drawer", "faucet",
-     "black_mug_x", "black_mug_y", "black_mug_z", "white_mug_x", "white_mug_y", "white_mug_z")
+     "black_mug_x", "black_mug_y", "black_mug_z", "white_mug_x", "white_mug_y", "white_mug_z",
+     "target_x", "target_y", "target_z")
 )
 STATE_DIM = len(STATE_LAYOUT)
-HAND, GRIPPER, DRAWER, FAUCET = slice(0, 3), 3, 4, 5
+HAND, GRIPPER, DRAWER, FAUCET, TARGET = slice(0, 3), 3, 4, 5, slice(12, 15)
 MUG_SLICES = {"black_mug": slice(6, 9), "white_mug": slice(9, 12)}
 
 ACTION_DIM = 4
@@ -108,7 +112,7 @@ class LorelEnv:
 
     # ----- state and observations -----
     def state(self) -> np.ndarray:
-        """The 12-d state (:data:`STATE_LAYOUT`), float32."""
+        """The 15-d state (:data:`STATE_LAYOUT`), float32."""
         d = self.data
         right, left = (d.xpos[i] for i in self._claws)
         grip = np.clip(np.linalg.norm(right - left) / 0.1, 0.0, 1.0)  # metaworld's normalised finger gap
@@ -120,6 +124,7 @@ class LorelEnv:
         out[FAUCET] = q[self._qadr["knob_Joint_1"]]
         for name, sl in MUG_SLICES.items():
             out[sl] = d.xpos[self.model.body(name).id]
+        out[TARGET] = d.mocap_pos[self._mocap]
         return out.astype(np.float32)
 
     def render(self, size: int | None = None) -> np.ndarray:

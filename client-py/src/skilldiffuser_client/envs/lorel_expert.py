@@ -183,7 +183,7 @@ def leave(previous: Motion, state: np.ndarray) -> list[Waypoint]:
 
 
 def plan(motion: Motion, state: np.ndarray) -> list[Waypoint]:
-    """The waypoints that perform ``motion`` from ``state`` (12-d, :mod:`.lorel`)."""
+    """The waypoints that perform ``motion`` from ``state`` (15-d, :mod:`.lorel`)."""
     if motion.obj == "drawer":
         return _drawer(motion)
     if motion.obj == "faucet":

@@ -8,7 +8,7 @@ A thin adapter over :class:`.lorel.LorelEnv`, the environment ``skilldiffuser-ev
   (:data:`.lorel_instructions.COMPOSITIONS`), or motion phrases joined by " and " as in the play
   labels ("move white mug left and close drawer"). Given only an ``instruction``, the task is the
   one it belongs to among the 77 evaluation instructions, the compositions or the play labels.
-- Observation: the 12-d state (float32; :data:`.lorel.STATE_LAYOUT`) or a ``(size, size, 3)``
+- Observation: the 15-d state (float32; :data:`.lorel.STATE_LAYOUT`) or a ``(size, size, 3)``
   uint8 image from the ``lorel`` camera.
 - Action: ``Box(-1, 1, (4,), float32)``: ``dx, dy, dz`` of the hand's mocap target and the grip.
 - Reset (from the environment's generator, ``reset(seed=...)``): ``start="eval"`` draws the
@@ -18,7 +18,7 @@ A thin adapter over :class:`.lorel.LorelEnv`, the environment ``skilldiffuser-ev
 - Step: ``terminated`` and reward 1.0 at the first step where all the task's motions hold
   against the start (LOReL's ``done = success``), else reward 0.0; truncation at 20 steps
   (LOReL's episode; pass ``max_episode_steps=40`` for the compositions, as
-  ``skilldiffuser-eval lorel-compose`` does). ``info``: ``success`` and ``state`` (the 12-d state,
+  ``skilldiffuser-eval lorel-compose`` does). ``info``: ``success`` and ``state`` (the 15-d state,
   also in image environments).
 """
 

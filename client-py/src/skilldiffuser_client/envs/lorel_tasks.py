@@ -1,6 +1,6 @@
 """LOReL's motions: success predicates, hindsight labels and evaluation initialisations.
 
-A :class:`Motion` is one change of one object between an initial and a current state (the 12-d
+A :class:`Motion` is one change of one object between an initial and a current state (the 15-d
 state of :mod:`.lorel`), with LOReL's thresholds: 0.02 m for the drawer and the mugs, π/10 for the
 faucet. Directions are what they mean in the ``lorel`` camera's image (docs/lorel.md): the camera
 looks from (−0.45, 0.95, 0.45) at (−0.1, 0.6, 0), so image-right is world (−1, −1)/√2 on the table
