@@ -16,7 +16,7 @@ Writes the JSON fixture used by the Rust encoder tests (by default
 Usage::
 
     bash scripts/setup-encoder.sh
-    python3 -m pip install numpy safetensors tokenizers
+    python3 -m pip install numpy safetensors "tokenizers<0.21"   # 1.0 dropped no_padding()
     python3 scripts/minilm_reference.py [--encoder-dir DIR] [--out FILE]
 """
 

@@ -1,0 +1,72 @@
+#!/usr/bin/env python3
+"""Would snapping each instruction to its nearest training instruction help? An estimate from a
+LOReL-style evaluation's results, without serving anything.
+
+Encodes every evaluated phrasing and every training instruction of the served model (its
+results.json lists them) with the frozen all-MiniLM-L6-v2 sentence embedding (the numpy reference,
+scripts/minilm_reference.py), and prints per rephrasing category how often the nearest training
+instruction (cosine) names the task's own motion. Then it estimates the task average if the
+server planned with that nearest instruction instead: an evaluation episode is fixed by (task,
+seed, repeat) — its start and its episode seed do not depend on the phrasing, and plans are
+deterministic given the seed — so an episode whose nearest instruction is the task's seen
+phrasing would be that seen episode exactly; one whose nearest instruction names another motion
+is counted as a failure (a lower bound).
+
+    python3 -m pip install numpy safetensors "tokenizers<0.21"
+    python3 scripts/probe_grounding.py docs/results/lorel-state/results.json [--single-motion]
+
+``--single-motion`` keeps only training instructions of one motion (no " and ") as candidates.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import pathlib
+import sys
+
+import numpy as np
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import minilm_reference as minilm  # a sibling script, not a package
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("results", type=pathlib.Path)
+    p.add_argument("--encoder-dir", type=pathlib.Path, default=minilm.default_encoder_dir())
+    p.add_argument("--single-motion", action="store_true", help="candidates: one-motion instructions only")
+    a = p.parse_args()
+    r = json.loads(a.results.read_text())
+    tok, w = minilm.load_tokenizer(a.encoder_dir), minilm.load_weights(a.encoder_dir)
+
+    def embed(text: str) -> np.ndarray:
+        return np.asarray(minilm.encode(text, tok, w)["embedding"])
+
+    training = [t for t in r["server"]["training_instructions"] if not (a.single_motion and " and " in t)]
+    bank = np.stack([embed(t) for t in training])
+    episodes = r["episodes"]
+    nearest = {ins: training[int(np.argmax(bank @ embed(ins)))] for ins in {e["instruction"] for e in episodes}}
+    right: dict[str, list[bool]] = collections.defaultdict(list)
+    for task, ins, cat in sorted({(e["task"], e["instruction"], e["category"]) for e in episodes}):
+        right[cat].append(nearest[ins] == task)
+        if nearest[ins] != task:
+            print(f"  {task:22s} {ins:36s} -> {nearest[ins]}")
+    for cat, v in right.items():
+        print(f"{cat:18s} nearest training instruction is the task's own: {sum(v)}/{len(v)}")
+    seen = {(e["task"], e["seed"], e["repeat"]): e["success"] for e in episodes if e["category"] == "seen"}
+    now: dict[str, list[bool]] = collections.defaultdict(list)
+    snapped: dict[str, list[bool]] = collections.defaultdict(list)
+    for e in episodes:
+        now[e["task"]].append(bool(e["success"]))
+        own = nearest[e["instruction"]] == e["task"]
+        snapped[e["task"]].append(bool(own and seen[(e["task"], e["seed"], e["repeat"])]))
+    for name, d in (("as evaluated", now), ("snapped (lower bound)", snapped)):
+        rates = {t: float(np.mean(v)) for t, v in d.items()}
+        per_task = " ".join(f"{t} {100 * x:.1f}" for t, x in rates.items())
+        print(f"{name:22s} task average {100 * np.mean(list(rates.values())):.1f}%  ({per_task})")
+
+
+if __name__ == "__main__":
+    main()
