@@ -16,6 +16,11 @@ is counted as a failure (a lower bound).
     python3 scripts/probe_grounding.py docs/results/lorel-state/results.json [--single-motion]
 
 ``--single-motion`` keeps only training instructions of one motion (no " and ") as candidates.
+``--instructions-out FILE`` writes every evaluated phrasing replaced by its nearest training
+instruction, per task and category, for ``skilldiffuser-eval lorel --instructions FILE`` (the
+exact snapped evaluation); ``--snapped-results`` reads that evaluation's results.json back and
+prints the exact task average with every evaluated phrasing weighted as in the 77 (the evaluation
+runs each distinct instruction of a task once, so phrasings that snap alike share episodes).
 """
 
 from __future__ import annotations
@@ -37,6 +42,8 @@ def main() -> None:
     p.add_argument("results", type=pathlib.Path)
     p.add_argument("--encoder-dir", type=pathlib.Path, default=minilm.default_encoder_dir())
     p.add_argument("--single-motion", action="store_true", help="candidates: one-motion instructions only")
+    p.add_argument("--instructions-out", type=pathlib.Path, help="write the snapped instructions file here")
+    p.add_argument("--snapped-results", type=pathlib.Path, help="results.json of the snapped evaluation")
     a = p.parse_args()
     r = json.loads(a.results.read_text())
     tok, w = minilm.load_tokenizer(a.encoder_dir), minilm.load_weights(a.encoder_dir)
@@ -55,6 +62,12 @@ def main() -> None:
             print(f"  {task:22s} {ins:36s} -> {nearest[ins]}")
     for cat, v in right.items():
         print(f"{cat:18s} nearest training instruction is the task's own: {sum(v)}/{len(v)}")
+    if a.instructions_out:
+        snapped_file: dict[str, dict[str, list[str]]] = collections.defaultdict(dict)
+        for e in episodes:
+            if e["seed"] == episodes[0]["seed"] and e["repeat"] == 0:  # each phrasing once
+                snapped_file[e["task"]].setdefault(e["category"], []).append(nearest[e["instruction"]])
+        a.instructions_out.write_text(json.dumps(snapped_file, indent=1) + "\n")
     seen = {(e["task"], e["seed"], e["repeat"]): e["success"] for e in episodes if e["category"] == "seen"}
     now: dict[str, list[bool]] = collections.defaultdict(list)
     snapped: dict[str, list[bool]] = collections.defaultdict(list)
@@ -62,7 +75,15 @@ def main() -> None:
         now[e["task"]].append(bool(e["success"]))
         own = nearest[e["instruction"]] == e["task"]
         snapped[e["task"]].append(bool(own and seen[(e["task"], e["seed"], e["repeat"])]))
-    for name, d in (("as evaluated", now), ("snapped (lower bound)", snapped)):
+    rows = [("as evaluated", now), ("snapped (lower bound)", snapped)]
+    if a.snapped_results:
+        ran = {(e["task"], e["instruction"], e["seed"], e["repeat"]): bool(e["success"])
+               for e in json.loads(a.snapped_results.read_text())["episodes"]}
+        exact: dict[str, list[bool]] = collections.defaultdict(list)
+        for e in episodes:
+            exact[e["task"]].append(ran[(e["task"], nearest[e["instruction"]], e["seed"], e["repeat"])])
+        rows.append(("snapped (exact)", exact))
+    for name, d in rows:
         rates = {t: float(np.mean(v)) for t, v in d.items()}
         per_task = " ".join(f"{t} {100 * x:.1f}" for t, x in rates.items())
         print(f"{name:22s} task average {100 * np.mean(list(rates.values())):.1f}%  ({per_task})")
