@@ -36,7 +36,8 @@ RUNS = {"images": [
     ("mt10", "mt10-state-flat-bc", "flat BC"),
     ("mt10", "mt10-ref-random", "random policy"),
     ("mt10", "mt10-ref-expert", "scripted experts"),
-    ("lorel", "lorel-state", "SkillDiffuser (language skip, dead-code restarts, guidance 2.0)"),
+    ("lorel", "lorel-state", "SkillDiffuser (language skip, dead-code restarts, guidance 2.0, grounding)"),
+    ("lorel", "lorel-state-no-grounding", "SkillDiffuser without instruction grounding"),
     ("lorel", "lorel-state-lang-diffuser", "Lang Diffuser"),
     ("lorel", "lorel-state-flat-bc", "flat BC"),
     # The same play episodes without the hand target in the state (docs/lorel.md), shipped before it.

@@ -58,3 +58,53 @@ fn matches_the_numpy_reference() {
         assert!(std::sync::Arc::ptr_eq(&e, &enc.encode(&s.text).unwrap()));
     }
 }
+
+/// Grounding with the real encoder: unseen LOReL phrasings snap to their own task's training
+/// phrasing (the direction word decides, not the verb), compositions to compositions, and
+/// training instructions stay themselves.
+#[test]
+fn grounding_snaps_unseen_phrasings_to_their_task() {
+    use skilldiffuser::policy::grounding::Grounding;
+    let enc = common::encoder();
+    let training: Vec<String> = [
+        "turn faucet left",
+        "turn faucet right",
+        "open drawer",
+        "close drawer",
+        "close drawer and turn faucet left",
+        "open drawer and turn faucet right",
+    ]
+    .map(String::from)
+    .to_vec();
+    let g = Grounding::new(&enc, &training).unwrap();
+    let ground = |text: &str| g.ground(text, &enc.embed(text).unwrap().pooled).to_owned();
+    assert_eq!(ground("rotate faucet right"), "turn faucet right");
+    assert_eq!(ground("rotate the faucet left"), "turn faucet left");
+    assert_eq!(ground("shut the drawer"), "close drawer");
+    assert_eq!(
+        ground("shut drawer and rotate faucet left"),
+        "close drawer and turn faucet left"
+    );
+    assert_eq!(ground("open drawer"), "open drawer");
+}
+
+/// The batched, padded pooling equals one sentence at a time.
+#[test]
+fn pooled_many_matches_one_at_a_time() {
+    let enc = common::encoder();
+    let texts: Vec<String> = [
+        "open drawer",
+        "move the white mug down and turn the faucet left",
+        "a",
+    ]
+    .map(String::from)
+    .to_vec();
+    for (text, many) in texts.iter().zip(enc.pooled_many(&texts).unwrap()) {
+        let one = enc.embed(text).unwrap().pooled;
+        assert!(
+            cosine(&one, &many) > 0.99999,
+            "{text}: {}",
+            cosine(&one, &many)
+        );
+    }
+}

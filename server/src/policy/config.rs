@@ -17,6 +17,9 @@ pub struct LanguageConfig {
     pub hidden_size: usize,
     /// Longest instruction, in tokens.
     pub max_tokens: usize,
+    /// Plan an instruction the model was not trained on as its nearest training instruction
+    /// (`grounding.rs`); an inference setting, off by default.
+    pub ground_to_training: bool,
 }
 
 impl Default for LanguageConfig {
@@ -24,6 +27,7 @@ impl Default for LanguageConfig {
         Self {
             hidden_size: 384,
             max_tokens: 64,
+            ground_to_training: false,
         }
     }
 }

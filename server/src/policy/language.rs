@@ -61,6 +61,9 @@ pub struct LanguageEncoder {
 /// instructions of the longest (64 tokens, ~100 KB each), 3,500 of a typical 12-token one.
 pub const DEFAULT_CACHE_BYTES: usize = 64 << 20;
 
+/// Sentences per forward pass in [`LanguageEncoder::pooled_many`].
+const BULK_BATCH: usize = 64;
+
 impl LanguageEncoder {
     /// Loads the encoder from `dir` (config.json, tokenizer.json, model.safetensors); sentences
     /// are truncated to `max_tokens` tokens.
@@ -155,6 +158,49 @@ impl LanguageEncoder {
         if let Some(e) = self.lock_cache().get(text) {
             return Ok(e);
         }
+        let emb = Arc::new(self.embed(text)?);
+        self.lock_cache().insert(text, emb.clone());
+        Ok(emb)
+    }
+
+    /// Pooled embeddings of many texts, in padded batches of `BULK_BATCH` (no cache): the same
+    /// vectors as [`Self::embed`] up to float rounding, several times faster for a long list.
+    pub fn pooled_many(&self, texts: &[String]) -> anyhow::Result<Vec<Vec<f32>>> {
+        let mut out = Vec::with_capacity(texts.len());
+        for chunk in texts.chunks(BULK_BATCH) {
+            let encs = chunk
+                .iter()
+                .map(|t| self.tokenizer.encode(t.as_str(), true))
+                .collect::<Result<Vec<_>, _>>()
+                .map_err(|e| anyhow::anyhow!("tokenizing: {e}"))?;
+            let len = encs.iter().map(|e| e.get_ids().len()).max().unwrap_or(0);
+            let (mut ids, mut mask) = (Vec::new(), Vec::new());
+            for e in &encs {
+                let n = e.get_ids().len();
+                ids.extend(
+                    e.get_ids()
+                        .iter()
+                        .copied()
+                        .chain(std::iter::repeat_n(0, len - n)),
+                );
+                mask.extend((0..len).map(|i| u32::from(i < n)));
+            }
+            let ids = Tensor::from_vec(ids, (chunk.len(), len), &Device::Cpu)?;
+            let mask = Tensor::from_vec(mask, (chunk.len(), len), &Device::Cpu)?;
+            let hidden = self.model.forward(&ids, &ids.zeros_like()?, Some(&mask))?; // (B, L, H)
+            let m = mask.to_dtype(DType::F32)?.unsqueeze(2)?; // (B, L, 1)
+            let mean = hidden
+                .broadcast_mul(&m)?
+                .sum(1)?
+                .broadcast_div(&m.sum(1)?)?; // (B, H)
+            let norm = mean.sqr()?.sum_keepdim(1)?.sqrt()?;
+            out.extend(mean.broadcast_div(&norm)?.to_vec2::<f32>()?);
+        }
+        Ok(out)
+    }
+
+    /// Encodes `text` without the cache (for bulk work that must not evict served instructions).
+    pub fn embed(&self, text: &str) -> anyhow::Result<InstructionEmbedding> {
         let enc = self
             .tokenizer
             .encode(text, true)
@@ -166,12 +212,10 @@ impl LanguageEncoder {
         let mean = out.mean(0)?;
         let norm = mean.sqr()?.sum_all()?.sqrt()?;
         let pooled = mean.broadcast_div(&norm)?.to_vec1::<f32>()?;
-        let emb = Arc::new(InstructionEmbedding {
+        Ok(InstructionEmbedding {
             tokens: out,
             pooled,
-        });
-        self.lock_cache().insert(text, emb.clone());
-        Ok(emb)
+        })
     }
 }
 

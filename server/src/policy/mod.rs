@@ -8,6 +8,7 @@ pub mod config;
 pub mod conv1d;
 pub mod diffusion;
 pub mod encoders;
+pub mod grounding;
 pub mod inference_ops;
 pub mod inverse_dynamics;
 pub mod language;

@@ -8,6 +8,7 @@
 use super::error::ServeError;
 use crate::policy::ModelConfig;
 use crate::policy::checkpoint::{self, LoadedModel};
+use crate::policy::grounding::Grounding;
 use crate::policy::language::{CacheStats, InstructionEmbedding, LanguageEncoder};
 use crate::policy::packed::WeightPrecision;
 use crate::policy::planner::{StageTimes, StepInput, StepOutput, plan_step};
@@ -110,7 +111,7 @@ impl Backend {
         std::thread::Builder::new()
             .name("skilldiffuser-model".into())
             .spawn(move || {
-                let (loaded, encoder, info) = match load(&cfg) {
+                let (loaded, instructions, info) = match load(&cfg) {
                     Ok(x) => x,
                     Err(e) => {
                         let _ = ready_tx.send(Some(Err(format!("{e:#}"))));
@@ -121,7 +122,9 @@ impl Backend {
                 while let Some(cmd) = rx.blocking_recv() {
                     match cmd {
                         Command::Encode { text, reply } => {
-                            let r = encode(&encoder, &text).map(|e| (e, encoder.cache_stats()));
+                            let r = instructions
+                                .encode(&text)
+                                .map(|e| (e, instructions.encoder.cache_stats()));
                             let _ = reply.send(r);
                         }
                         Command::Plan {
@@ -154,7 +157,44 @@ impl Backend {
     }
 }
 
-fn load(cfg: &BackendConfig) -> anyhow::Result<(LoadedModel, LanguageEncoder, ModelInfo)> {
+/// The language side of the model thread: the encoder and, when the checkpoint asks for it,
+/// the grounding of unseen instructions.
+struct Instructions {
+    encoder: LanguageEncoder,
+    grounding: Option<Grounding>,
+}
+
+impl Instructions {
+    /// The embedding to plan `text` with (checked against the token limit first).
+    fn encode(&self, text: &str) -> Result<Arc<InstructionEmbedding>, ServeError> {
+        let n = self.encoder.token_count(text)?;
+        if n > self.encoder.max_tokens() {
+            return Err(ServeError::invalid(
+                "instruction",
+                format!(
+                    "{n} tokens, at most {} are allowed",
+                    self.encoder.max_tokens()
+                ),
+            ));
+        }
+        let emb = self.encoder.encode(text)?;
+        let Some(grounding) = &self.grounding else {
+            return Ok(emb);
+        };
+        let target = grounding.ground(text, &emb.pooled);
+        if target == text {
+            return Ok(emb);
+        }
+        tracing::debug!(
+            instruction = text,
+            grounded = target,
+            "instruction grounded"
+        );
+        Ok(self.encoder.encode(target)?)
+    }
+}
+
+fn load(cfg: &BackendConfig) -> anyhow::Result<(LoadedModel, Instructions, ModelInfo)> {
     let mut loaded = checkpoint::load(&cfg.checkpoint)?;
     loaded.model.freeze_unet(cfg.weights)?;
     if let Some(sampler) = cfg.sampler {
@@ -218,18 +258,13 @@ fn load(cfg: &BackendConfig) -> anyhow::Result<(LoadedModel, LanguageEncoder, Mo
         max_tokens,
         weights: cfg.weights,
     };
-    Ok((loaded, encoder, info))
-}
-
-fn encode(encoder: &LanguageEncoder, text: &str) -> Result<Arc<InstructionEmbedding>, ServeError> {
-    let n = encoder.token_count(text)?;
-    if n > encoder.max_tokens() {
-        return Err(ServeError::invalid(
-            "instruction",
-            format!("{n} tokens, at most {} are allowed", encoder.max_tokens()),
-        ));
-    }
-    Ok(encoder.encode(text)?)
+    let grounding = if loaded.model.cfg.language.ground_to_training {
+        Some(Grounding::new(&encoder, &loaded.provenance.instructions)?)
+    } else {
+        None
+    };
+    let instructions = Instructions { encoder, grounding };
+    Ok((loaded, instructions, info))
 }
 
 fn run_batch(loaded: &LoadedModel, sampler: Sampler, jobs: Vec<PlanJob>) {
