@@ -92,7 +92,10 @@ fn forward_macs(model: &SkillDiffuser, tokens: usize) -> anyhow::Result<usize> {
         let (w, n) = (sp.dim, tokens + sp.context);
         let per_token = 4 * w * w + 2 * w * sp.mlp_dim;
         let embed = tokens * cfg.language.hidden_size * w + sp.context * d * w;
-        embed + sp.layers * (n * per_token + 2 * n * n * w) + w * sp.skill_dim
+        // The last block keeps one position: keys and values of all n, the rest of one.
+        let last = n * 2 * w * w + per_token - 2 * w * w + 2 * n * w;
+        let blocks = sp.layers.saturating_sub(1) * (n * per_token + 2 * n * n * w) + last;
+        embed + blocks + w * sp.skill_dim
     } else {
         0
     };

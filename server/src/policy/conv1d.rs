@@ -6,7 +6,7 @@
 
 use super::inference_ops::{GroupNormMish, PackedConv};
 use super::packed::{PackedMatrix, WeightPrecision};
-use super::train_ops::{AddOverRowsOp, GroupNormMishOp};
+use super::train_ops::{AddOverRowsOp, GroupNormMishOp, Im2colOp};
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use std::sync::Arc;
@@ -142,20 +142,15 @@ impl Module for Conv {
             return self.packed_forward(packed, xs, 1);
         }
         let (b, _, c_in) = xs.dims3()?;
-        let xs = if self.pad != (0, 0) {
-            xs.pad_with_zeros(1, self.pad.0, self.pad.1)?
+        let patches = if self.k == 1 && self.pad == (0, 0) {
+            xs.contiguous()?
         } else {
-            xs.clone()
+            xs.contiguous()?.apply_op1(Im2colOp {
+                k: self.k,
+                pad: self.pad,
+            })? // (B, L_out, k·C_in), tap-major like the weight
         };
-        let l_out = xs.dim(1)? + 1 - self.k;
-        let patches = if self.k == 1 {
-            xs
-        } else {
-            let views = (0..self.k)
-                .map(|j| xs.narrow(1, j, l_out))
-                .collect::<Result<Vec<_>>>()?;
-            Tensor::cat(&views, 2)? // (B, L_out, k·C_in), tap-major like the weight
-        };
+        let l_out = patches.dim(1)?;
         let c_out = self.bias.dim(0)?;
         let w = self.weight.reshape((self.k * c_in, c_out))?;
         patches

@@ -58,7 +58,7 @@ impl CustomOp1 for PackedConv {
 /// `eˣ` for `x ≤ 88` without a libm call, so that loops over it vectorise: `2ⁿ · p(r)` with
 /// `x = n·ln 2 + r`, `|r| ≤ ln 2 / 2`, and a degree-6 Taylor polynomial (relative error < 3e-7).
 #[inline(always)]
-fn exp_approx(x: f32) -> f32 {
+pub(crate) fn exp_approx(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
@@ -87,7 +87,7 @@ fn mish(x: f32) -> f32 {
 
 /// Sum with eight independent partial sums (vectorisable; order differs from a serial sum).
 #[inline(always)]
-fn lane_sum(xs: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+pub(crate) fn lane_sum(xs: &[f32], f: impl Fn(f32) -> f32) -> f32 {
     let mut acc = [0f32; 8];
     let chunks = xs.chunks_exact(8);
     let tail: f32 = chunks.remainder().iter().map(|&x| f(x)).sum();
@@ -148,6 +148,57 @@ fn group_norm_mish_avx512(op: &GroupNormMish, sample: &[f32], dst: &mut [f32], c
     group_norm_mish(op, sample, dst, c) // the same loops, vectorised 16 wide
 }
 
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn group_norm_mish_avx2(op: &GroupNormMish, sample: &[f32], dst: &mut [f32], c: usize) {
+    group_norm_mish(op, sample, dst, c) // the same loops, vectorised 8 wide
+}
+
+/// The widest vector unit this CPU has for the per-sample loops here and in
+/// [`super::train_ops`]. Every width runs the same code with the same summation order
+/// ([`lane_sum`]'s eight partial sums), so results do not depend on it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Simd {
+    Avx512,
+    Avx2,
+    Baseline,
+}
+
+impl Simd {
+    pub(crate) fn detect() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                return Self::Avx512;
+            }
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                return Self::Avx2;
+            }
+        }
+        Self::Baseline
+    }
+}
+
+impl GroupNormMish {
+    /// The op over contiguous `x (B, L, C)` into `out` of the same size.
+    pub(crate) fn apply(&self, x: &[f32], out: &mut [f32], l: usize, c: usize) {
+        let simd = Simd::detect();
+        for (sample, dst) in x.chunks_exact(l * c).zip(out.chunks_exact_mut(l * c)) {
+            match simd {
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: the CPU has AVX-512F (`Simd::detect`).
+                Simd::Avx512 => unsafe { group_norm_mish_avx512(self, sample, dst, c) },
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: the CPU has AVX2 and FMA (`Simd::detect`).
+                Simd::Avx2 => unsafe { group_norm_mish_avx2(self, sample, dst, c) },
+                _ => group_norm_mish(self, sample, dst, c),
+            }
+        }
+    }
+}
+
 /// GroupNorm (affine, ε = 1e-5) then Mish over `(B, L, C)`.
 #[derive(Debug, Clone)]
 pub struct GroupNormMish {
@@ -171,17 +222,7 @@ impl CustomOp1 for GroupNormMish {
             )
         }
         let mut out = vec![0f32; b * l * c];
-        #[cfg(target_arch = "x86_64")]
-        let avx512 = std::arch::is_x86_feature_detected!("avx512f");
-        for (sample, dst) in x.chunks_exact(l * c).zip(out.chunks_exact_mut(l * c)) {
-            #[cfg(target_arch = "x86_64")]
-            if avx512 {
-                // SAFETY: the CPU has AVX-512F (checked above).
-                unsafe { group_norm_mish_avx512(self, sample, dst, c) };
-                continue;
-            }
-            group_norm_mish(self, sample, dst, c);
-        }
+        self.apply(x, &mut out, l, c);
         Ok((CpuStorage::F32(out), layout.shape().clone()))
     }
 }

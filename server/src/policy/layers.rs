@@ -2,9 +2,11 @@
 //!
 //! candle's fused `LayerNorm` and `softmax_last_dim` have no gradient, and its Mish overflows to
 //! NaN gradients above ~88 (shared/reference/rust-stack.md §4), so these are written from
-//! primitives that all have a backward.
+//! primitives that all have a backward — except LayerNorm, a fused op with its own backward
+//! (`train_ops::LayerNormOp`, held to the primitive formula in its tests).
 
 use super::rng::Rng;
+use super::train_ops::LayerNormOp;
 use candle_core::{D, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
@@ -27,11 +29,13 @@ impl LayerNorm {
 
 impl Module for LayerNorm {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        let mean = xs.mean_keepdim(D::Minus1)?;
-        let xc = xs.broadcast_sub(&mean)?;
-        let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
-        let xn = xc.broadcast_div(&(var + self.eps)?.sqrt()?)?;
-        xn.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)
+        xs.contiguous()?.apply_op3(
+            &self.weight,
+            &self.bias,
+            LayerNormOp {
+                eps: self.eps as f32,
+            },
+        )
     }
 }
 

@@ -101,10 +101,20 @@ impl Block {
         })
     }
 
-    /// `xs (B, S, d)`, additive attention bias `(B, 1, S, S)`.
-    fn forward(&self, xs: &Tensor, bias: &Tensor, rng: Option<&mut Rng>) -> Result<Tensor> {
+    /// The block's outputs at positions `first..S`, `(B, S − first, d)`, for `xs (B, S, d)` and
+    /// the additive attention bias `(B, 1, S, S)`. Keys and values come from every position;
+    /// queries, the projection and the MLP only from the kept ones — the skill head reads the
+    /// last position alone, so the last block computes only that one (a third of the
+    /// predictor's arithmetic otherwise).
+    fn forward(
+        &self,
+        xs: &Tensor,
+        bias: &Tensor,
+        first: usize,
+        rng: Option<&mut Rng>,
+    ) -> Result<Tensor> {
         let (b, s, d) = xs.dims3()?;
-        let dh = d / self.heads;
+        let (heads, dh, n) = (self.heads, d / self.heads, s - first);
         let mut rng = rng;
         let mut drop = |t: Tensor| -> Result<Tensor> {
             match rng.as_deref_mut() {
@@ -112,30 +122,29 @@ impl Block {
                 None => Ok(t),
             }
         };
-        // 1. attention
-        let qkv = self
-            .qkv
-            .forward(&self.ln1.forward(xs)?)?
-            .reshape((b, s, 3, self.heads, dh))?;
-        let q = qkv
-            .narrow(2, 0, 1)?
-            .squeeze(2)?
-            .transpose(1, 2)?
-            .contiguous()?; // (B, h, S, dh)
-        let k = qkv
-            .narrow(2, 1, 1)?
-            .squeeze(2)?
-            .transpose(1, 2)?
-            .contiguous()?;
-        let v = qkv
-            .narrow(2, 2, 1)?
-            .squeeze(2)?
-            .transpose(1, 2)?
-            .contiguous()?;
-        let att = (q.matmul(&k.t()?)? / (dh as f64).sqrt())?.broadcast_add(bias)?;
+        // 1. attention: the qkv projection's rows are [q; k; v]
+        let (w, w_bias) = (self.qkv.weight(), self.qkv.bias());
+        let rows = |from: usize, count: usize| -> Result<Linear> {
+            let bias = w_bias.map(|t| t.narrow(0, from, count)).transpose()?;
+            Ok(Linear::new(w.narrow(0, from, count)?, bias))
+        };
+        let heads_first = |t: Tensor, len: usize| -> Result<Tensor> {
+            t.reshape((b, len, heads, dh))?
+                .transpose(1, 2)?
+                .contiguous() // (B, h, len, dh)
+        };
+        let normed = self.ln1.forward(xs)?;
+        let kv = rows(d, 2 * d)?.forward(&normed)?.reshape((b, s, 2, d))?;
+        let k = heads_first(kv.narrow(2, 0, 1)?.squeeze(2)?, s)?;
+        let v = heads_first(kv.narrow(2, 1, 1)?.squeeze(2)?, s)?;
+        let kept = normed.narrow(1, first, n)?.contiguous()?; // a strided input would take
+        // candle's broadcast matmul
+        let q = heads_first(rows(0, d)?.forward(&kept)?, n)?;
+        let att =
+            (q.matmul(&k.t()?)? / (dh as f64).sqrt())?.broadcast_add(&bias.narrow(2, first, n)?)?; // (B, h, n, S)
         let att = drop(candle_nn::ops::softmax(&att, D::Minus1)?)?;
-        let y = att.matmul(&v)?.transpose(1, 2)?.reshape((b, s, d))?;
-        let xs = (xs + drop(self.proj.forward(&y)?)?)?;
+        let y = att.matmul(&v)?.transpose(1, 2)?.reshape((b, n, d))?;
+        let xs = (xs.narrow(1, first, n)? + drop(self.proj.forward(&y)?)?)?;
         // 2. MLP
         let h = self
             .fc_out
@@ -206,7 +215,7 @@ impl SkillPredictor {
     /// Continuous skills z̃ `(B, skill_dim)`, read at the last state token. Dropout is on when
     /// `rng` is given (training).
     pub fn forward(&self, inp: &SkillInputs, mut rng: Option<&mut Rng>) -> Result<Tensor> {
-        let (b, l, _) = inp.lang.dims3()?;
+        let l = inp.lang.dim(1)?;
         let c = inp.states.dim(1)?;
         let s = l + c;
         // 1. tokens
@@ -231,12 +240,12 @@ impl SkillPredictor {
         let allowed = keys.unsqueeze(1)?.broadcast_mul(&causal)?; // (B, S, S)
         let bias = ((allowed - 1.0)? * 1e9)?.unsqueeze(1)?;
         // 3. blocks
-        for block in &self.blocks {
-            xs = block.forward(&xs, &bias, rng.as_deref_mut())?;
+        for (i, block) in self.blocks.iter().enumerate() {
+            let first = if i + 1 == self.blocks.len() { s - 1 } else { 0 };
+            xs = block.forward(&xs, &bias, first, rng.as_deref_mut())?;
         }
-        // 4. read the current step
-        let last = self.ln_f.forward(&xs.narrow(1, s - 1, 1)?.squeeze(1)?)?;
-        let _ = b;
+        // 4. read the current step: the last block kept only it
+        let last = self.ln_f.forward(&xs.squeeze(1)?)?;
         let z = self.head.forward(&last)?;
         match &self.lang_skip {
             Some((ln, skip)) => {
@@ -265,6 +274,30 @@ mod tests {
             state_mask: Tensor::new(&[[0u32, 1, 1]], &dev)?,
             timesteps: Tensor::new(&[[0u32, 0, 1]], &dev)?,
         })
+    }
+
+    #[test]
+    fn a_block_kept_at_the_last_position_is_its_full_output_there() -> Result<()> {
+        let store = ParamStore::new(0);
+        let cfg = SkillPredictorConfig {
+            dim: 16,
+            heads: 4,
+            mlp_dim: 32,
+            ..Default::default()
+        };
+        let block = Block::new(&cfg, store.var_builder())?;
+        let (b, s) = (3, 7);
+        let mut rng = Rng::new(2);
+        let xs = Tensor::from_vec(rng.normal_vec(b * s * 16), (b, s, 16), &Device::Cpu)?;
+        let causal: Vec<f32> = (0..s * s)
+            .map(|i| if i % s <= i / s { 0.0 } else { -1e9 })
+            .collect();
+        let bias = Tensor::from_vec(causal, (1, 1, s, s), &Device::Cpu)?.repeat((b, 1, 1, 1))?;
+        let full = block.forward(&xs, &bias, 0, None)?.narrow(1, s - 1, 1)?;
+        let last = block.forward(&xs, &bias, s - 1, None)?;
+        let diff = (full - last)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(diff < 1e-5, "{diff}");
+        Ok(())
     }
 
     #[test]

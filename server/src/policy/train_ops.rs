@@ -1,4 +1,5 @@
-//! Differentiable fused ops for training: GroupNorm → Mish, and a row-broadcast add.
+//! Differentiable fused ops for training: GroupNorm → Mish, LayerNorm, a row-broadcast add, and
+//! the convolution's im2col.
 //!
 //! Built from candle primitives, GroupNorm → Mish is about fifteen element-wise passes forward
 //! and as many backward, each allocating, and its broadcasts reduce their gradients with candle's
@@ -7,7 +8,7 @@
 //! pass forward and two backward, over channels-last `(B, L, C)` f32.
 //! `tests` hold them to the primitive path (values and gradients) and to finite differences.
 
-use super::inference_ops::group_moments;
+use super::inference_ops::{GroupNormMish, Simd, exp_approx, group_moments};
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, bail};
 
 /// GroupNorm's ε (PyTorch's default, as in the primitive [`super::conv1d::GroupNorm`]).
@@ -28,18 +29,15 @@ fn contiguous<'a>(op: &str, storage: &'a CpuStorage, layout: &Layout) -> Result<
     Ok(&data[start..end])
 }
 
-/// `(mish(z), mish'(z))` with one `exp`: `tanh(softplus(z)) = n / (n + 2)` for `n = u(u + 2)`,
-/// `u = eᶻ`; past 20, `tanh(softplus(z)) = 1` in f32.
+/// `mish'(z)` with one `exp`: `tanh(softplus(z)) = n / (n + 2)` for `n = u(u + 2)`, `u = eᶻ`;
+/// past 20, `tanh(softplus(z)) = 1` in f32. Branch-free, so loops over it vectorise.
 #[inline(always)]
-fn mish_and_slope(z: f32) -> (f32, f32) {
-    if z > 20.0 {
-        return (z, 1.0);
-    }
-    let u = z.exp();
+fn mish_slope(z: f32) -> f32 {
+    let u = exp_approx(z.min(20.0));
     let n = u * (u + 2.0);
     let d = n + 2.0;
-    let t = n / d;
-    (z * t, t + 4.0 * z * u * (u + 1.0) / (d * d))
+    let slope = n / d + 4.0 * z * u * (u + 1.0) / (d * d);
+    if z > 20.0 { 1.0 } else { slope }
 }
 
 /// Per group of one sample `(L, C)`: (mean, 1/√(var + ε)).
@@ -91,17 +89,14 @@ impl CustomOp3 for GroupNormMishOp {
             contiguous(self.name(), ws, wl)?,
             contiguous(self.name(), bs, bl)?,
         );
-        let cg = c / self.groups;
+        // The planning op's loops: the same arithmetic, vectorised.
+        let op = GroupNormMish {
+            weight: w.to_vec(),
+            bias: bias.to_vec(),
+            groups: self.groups,
+        };
         let mut out = vec![0f32; b * l * c];
-        for (sample, dst) in x.chunks_exact(l * c).zip(out.chunks_exact_mut(l * c)) {
-            let stats = group_stats(sample, c, self.groups);
-            for (drow, row) in dst.chunks_exact_mut(c).zip(sample.chunks_exact(c)) {
-                for ch in 0..c {
-                    let (mean, rstd) = stats[ch / cg];
-                    drow[ch] = mish_and_slope((row[ch] - mean) * rstd * w[ch] + bias[ch]).0;
-                }
-            }
-        }
+        op.apply(x, &mut out, l, c);
         Ok((CpuStorage::F32(out), xl.shape().clone()))
     }
 
@@ -115,31 +110,30 @@ impl CustomOp3 for GroupNormMishOp {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (b, l, c) = x.dims3()?;
         let (xv, wv, bv, dy) = (f32s(x)?, f32s(w)?, f32s(bias)?, f32s(grad)?);
-        let (groups, cg) = (self.groups, c / self.groups);
-        let n = (l * cg) as f32;
         let (mut dx, mut dw, mut db) = (vec![0f32; b * l * c], vec![0f32; c], vec![0f32; c]);
-        // Per sample: xn and dxn = dz·w, then dx = rstd·(dxn − mean(dxn) − xn·mean(dxn·xn)).
-        let mut xn = vec![0f32; l * c];
-        let mut dxn = vec![0f32; l * c];
-        for s in 0..b {
-            let range = s * l * c..(s + 1) * l * c;
-            let stats = group_stats(&xv[range.clone()], c, groups);
-            let (mut sum1, mut sum2) = (vec![0f32; groups], vec![0f32; groups]);
-            for (i, (&xi, &gi)) in xv[range.clone()].iter().zip(&dy[range.clone()]).enumerate() {
-                let ch = i % c;
-                let g = ch / cg;
-                let (mean, rstd) = stats[g];
-                xn[i] = (xi - mean) * rstd;
-                let dz = gi * mish_and_slope(xn[i] * wv[ch] + bv[ch]).1;
-                dw[ch] += dz * xn[i];
-                db[ch] += dz;
-                dxn[i] = dz * wv[ch];
-                sum1[g] += dxn[i];
-                sum2[g] += dxn[i] * xn[i];
-            }
-            for (i, d) in dx[range].iter_mut().enumerate() {
-                let g = (i % c) / cg;
-                *d = stats[g].1 * (dxn[i] - sum1[g] / n - xn[i] * sum2[g] / n);
+        let mut scratch = GroupNormMishGrad {
+            weight: &wv,
+            bias: &bv,
+            groups: self.groups,
+            dw: &mut dw,
+            db: &mut db,
+            xn: vec![0f32; l * c],
+            dxn: vec![0f32; l * c],
+        };
+        let simd = Simd::detect();
+        for ((sample, g), d) in xv
+            .chunks_exact(l * c)
+            .zip(dy.chunks_exact(l * c))
+            .zip(dx.chunks_exact_mut(l * c))
+        {
+            match simd {
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: the CPU has AVX-512F (`Simd::detect`).
+                Simd::Avx512 => unsafe { scratch.sample_avx512(sample, g, d) },
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: the CPU has AVX2 and FMA (`Simd::detect`).
+                Simd::Avx2 => unsafe { scratch.sample_avx2(sample, g, d) },
+                _ => scratch.sample(sample, g, d),
             }
         }
         let dev = x.device();
@@ -148,6 +142,78 @@ impl CustomOp3 for GroupNormMishOp {
             Some(Tensor::from_vec(dw, c, dev)?),
             Some(Tensor::from_vec(db, c, dev)?),
         ))
+    }
+}
+
+/// GroupNorm → Mish backward, one sample `(L, C)` at a time: accumulates the weight and bias
+/// gradients, writes dx = rstd · (dx̂ − mean(dx̂) − x̂ · mean(dx̂ · x̂)) per group, dx̂ = dz · w.
+struct GroupNormMishGrad<'a> {
+    weight: &'a [f32],
+    bias: &'a [f32],
+    groups: usize,
+    dw: &'a mut [f32],
+    db: &'a mut [f32],
+    /// Scratch of one sample: x̂ and dx̂.
+    xn: Vec<f32>,
+    dxn: Vec<f32>,
+}
+
+impl GroupNormMishGrad<'_> {
+    #[inline(always)]
+    fn sample(&mut self, x: &[f32], dy: &[f32], dx: &mut [f32]) {
+        let c = self.weight.len();
+        let cg = c / self.groups;
+        let stats = group_stats(x, c, self.groups);
+        // x̂ = x · rstd + shift per channel, the group's statistics folded in
+        let rstd: Vec<f32> = (0..c).map(|ch| stats[ch / cg].1).collect();
+        let shift: Vec<f32> = (0..c).map(|ch| -stats[ch / cg].0 * rstd[ch]).collect();
+        // per-channel sums of dx̂ and dx̂ · x̂, reduced to groups after the pass
+        let (mut s1, mut s2) = (vec![0f32; c], vec![0f32; c]);
+        let rows = x.chunks_exact(c).zip(dy.chunks_exact(c));
+        for ((xr, gr), (nr, dr)) in rows.zip(
+            self.xn
+                .chunks_exact_mut(c)
+                .zip(self.dxn.chunks_exact_mut(c)),
+        ) {
+            for ch in 0..c {
+                let n = xr[ch] * rstd[ch] + shift[ch];
+                let dz = gr[ch] * mish_slope(n * self.weight[ch] + self.bias[ch]);
+                self.dw[ch] += dz * n;
+                self.db[ch] += dz;
+                let d = dz * self.weight[ch];
+                s1[ch] += d;
+                s2[ch] += d * n;
+                nr[ch] = n;
+                dr[ch] = d;
+            }
+        }
+        let count = (x.len() / c * cg) as f32;
+        let mean_of = |s: &[f32], ch: usize| {
+            let g = ch / cg;
+            s[g * cg..(g + 1) * cg].iter().sum::<f32>() / count
+        };
+        let m1: Vec<f32> = (0..c).map(|ch| mean_of(&s1, ch)).collect();
+        let m2: Vec<f32> = (0..c).map(|ch| mean_of(&s2, ch)).collect();
+        for (d, (nr, dr)) in dx
+            .chunks_exact_mut(c)
+            .zip(self.xn.chunks_exact(c).zip(self.dxn.chunks_exact(c)))
+        {
+            for ch in 0..c {
+                d[ch] = rstd[ch] * (dr[ch] - m1[ch] - nr[ch] * m2[ch]);
+            }
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    fn sample_avx512(&mut self, x: &[f32], dy: &[f32], dx: &mut [f32]) {
+        self.sample(x, dy, dx) // the same loops, vectorised 16 wide
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn sample_avx2(&mut self, x: &[f32], dy: &[f32], dx: &mut [f32]) {
+        self.sample(x, dy, dx) // the same loops, vectorised 8 wide
     }
 }
 
@@ -209,6 +275,12 @@ impl CustomOp2 for AddOverRowsOp {
         ))
     }
 }
+
+mod im2col;
+mod layer_norm;
+
+pub use im2col::Im2colOp;
+pub use layer_norm::LayerNormOp;
 
 #[cfg(test)]
 mod tests;

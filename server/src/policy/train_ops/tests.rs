@@ -110,6 +110,107 @@ fn group_norm_mish_gradient_matches_finite_differences() -> Result<()> {
     Ok(())
 }
 
+/// LayerNorm from differentiable primitives (what `layers::LayerNorm` was before the fused op).
+fn layer_norm_primitives(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
+    let mean = x.mean_keepdim(candle_core::D::Minus1)?;
+    let xc = x.broadcast_sub(&mean)?;
+    let var = xc.sqr()?.mean_keepdim(candle_core::D::Minus1)?;
+    let xn = xc.broadcast_div(&(var + f64::from(EPS))?.sqrt()?)?;
+    xn.broadcast_mul(w)?.broadcast_add(b)
+}
+
+#[test]
+fn layer_norm_matches_the_primitives_in_value_and_gradient() -> Result<()> {
+    let op = LayerNormOp { eps: EPS };
+    for shape in [(3, 8, 32), (2, 1, 384), (4, 5, 3)] {
+        let (x, w, b, up) = case(shape)?;
+        let fused = x.apply_op3(&w, &b, op)?;
+        let prim = layer_norm_primitives(&x, &w, &b)?;
+        assert!(
+            max_diff(&fused, &prim) <= 1e-5 * scale(&prim),
+            "{shape:?}: forward"
+        );
+        let gf = (fused * &up)?.sum_all()?.backward()?;
+        let gp = (prim * &up)?.sum_all()?.backward()?;
+        for (label, t) in [
+            ("x", x.as_tensor()),
+            ("weight", w.as_tensor()),
+            ("bias", b.as_tensor()),
+        ] {
+            let (got, want) = (gf.get(t).expect(label), gp.get(t).expect(label));
+            let err = max_diff(got, want);
+            assert!(
+                err <= 1e-4 * scale(want) + 1e-6,
+                "{shape:?} d{label}: {err} of {}",
+                scale(want)
+            );
+        }
+    }
+    // dx against finite differences
+    let (x, w, b, up) = case((2, 3, 8))?;
+    let loss = |x: &Tensor| -> Result<f32> {
+        (x.apply_op3(w.as_tensor(), b.as_tensor(), op)? * &up)?
+            .sum_all()?
+            .to_scalar::<f32>()
+    };
+    let grads = (x.apply_op3(&w, &b, op)? * &up)?.sum_all()?.backward()?;
+    let analytic = grads
+        .get(x.as_tensor())
+        .expect("dx")
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    let x0 = x.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+    let h = 1e-2f32;
+    for i in [0, 5, 11, 23, 40] {
+        let (mut plus, mut minus) = (x0.clone(), x0.clone());
+        plus[i] += h;
+        minus[i] -= h;
+        let f = |v: Vec<f32>| Tensor::from_vec(v, (2, 3, 8), &Device::Cpu).and_then(|t| loss(&t));
+        let numeric = (f(plus)? - f(minus)?) / (2.0 * h);
+        let err = (numeric - analytic[i]).abs();
+        assert!(
+            err <= 2e-2 * analytic[i].abs().max(1.0),
+            "x[{i}]: {numeric} vs {}",
+            analytic[i]
+        );
+    }
+    // a weight of another width is an error, not a panic
+    let w3 = Tensor::ones(3, candle_core::DType::F32, &Device::Cpu)?;
+    assert!(x.apply_op3(&w3, &w3, op).is_err());
+    Ok(())
+}
+
+#[test]
+fn im2col_matches_padded_shifted_views_in_value_and_gradient() -> Result<()> {
+    let dev = Device::Cpu;
+    for (k, pad, l) in [
+        (5, (2, 2), 8),
+        (3, (1, 1), 1),
+        (1, (0, 0), 4),
+        (2, (0, 1), 3),
+    ] {
+        let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (3, l, 4), &dev)?)?;
+        let fused = x.apply_op1(Im2colOp { k, pad })?;
+        // The primitive path conv1d used before: pad, k shifted views, concatenated.
+        let padded = x.pad_with_zeros(1, pad.0, pad.1)?;
+        let l_out = padded.dim(1)? + 1 - k;
+        let views = (0..k)
+            .map(|j| padded.narrow(1, j, l_out))
+            .collect::<Result<Vec<_>>>()?;
+        let prim = Tensor::cat(&views, 2)?;
+        assert!(max_diff(&fused, &prim) == 0.0, "k {k} pad {pad:?}");
+        let up = Tensor::randn(0f32, 1.0, prim.shape(), &dev)?;
+        let gf = (fused * &up)?.sum_all()?.backward()?;
+        let gp = (prim * &up)?.sum_all()?.backward()?;
+        let t = x.as_tensor();
+        let err = max_diff(gf.get(t).expect("dx"), gp.get(t).expect("dx"));
+        assert!(err <= 1e-5, "k {k} pad {pad:?}: {err}");
+    }
+    let x = Tensor::zeros((1, 2, 3), candle_core::DType::F32, &dev)?;
+    assert!(x.apply_op1(Im2colOp { k: 4, pad: (0, 1) }).is_err());
+    Ok(())
+}
+
 #[test]
 fn add_over_rows_matches_broadcast_add() -> Result<()> {
     let dev = Device::Cpu;
