@@ -169,18 +169,23 @@ impl GroupNormMishGrad<'_> {
         let shift: Vec<f32> = (0..c).map(|ch| -stats[ch / cg].0 * rstd[ch]).collect();
         // per-channel sums of dx̂ and dx̂ · x̂, reduced to groups after the pass
         let (mut s1, mut s2) = (vec![0f32; c], vec![0f32; c]);
+        // Every slice re-cut to length c, so the loop below has no bounds checks and vectorises.
+        let (w, b) = (&self.weight[..c], &self.bias[..c]);
+        let (dw, db) = (&mut self.dw[..c], &mut self.db[..c]);
+        let (s1, s2, rstd_c, shift_c) = (&mut s1[..c], &mut s2[..c], &rstd[..c], &shift[..c]);
         let rows = x.chunks_exact(c).zip(dy.chunks_exact(c));
         for ((xr, gr), (nr, dr)) in rows.zip(
             self.xn
                 .chunks_exact_mut(c)
                 .zip(self.dxn.chunks_exact_mut(c)),
         ) {
+            let (xr, gr, nr, dr) = (&xr[..c], &gr[..c], &mut nr[..c], &mut dr[..c]);
             for ch in 0..c {
-                let n = xr[ch] * rstd[ch] + shift[ch];
-                let dz = gr[ch] * mish_slope(n * self.weight[ch] + self.bias[ch]);
-                self.dw[ch] += dz * n;
-                self.db[ch] += dz;
-                let d = dz * self.weight[ch];
+                let n = xr[ch] * rstd_c[ch] + shift_c[ch];
+                let dz = gr[ch] * mish_slope(n * w[ch] + b[ch]);
+                dw[ch] += dz * n;
+                db[ch] += dz;
+                let d = dz * w[ch];
                 s1[ch] += d;
                 s2[ch] += d * n;
                 nr[ch] = n;
@@ -192,14 +197,16 @@ impl GroupNormMishGrad<'_> {
             let g = ch / cg;
             s[g * cg..(g + 1) * cg].iter().sum::<f32>() / count
         };
-        let m1: Vec<f32> = (0..c).map(|ch| mean_of(&s1, ch)).collect();
-        let m2: Vec<f32> = (0..c).map(|ch| mean_of(&s2, ch)).collect();
+        let m1: Vec<f32> = (0..c).map(|ch| mean_of(s1, ch)).collect();
+        let m2: Vec<f32> = (0..c).map(|ch| mean_of(s2, ch)).collect();
+        let (m1, m2) = (&m1[..c], &m2[..c]);
         for (d, (nr, dr)) in dx
             .chunks_exact_mut(c)
             .zip(self.xn.chunks_exact(c).zip(self.dxn.chunks_exact(c)))
         {
+            let (d, nr, dr) = (&mut d[..c], &nr[..c], &dr[..c]);
             for ch in 0..c {
-                d[ch] = rstd[ch] * (dr[ch] - m1[ch] - nr[ch] * m2[ch]);
+                d[ch] = rstd_c[ch] * (dr[ch] - m1[ch] - nr[ch] * m2[ch]);
             }
         }
     }
