@@ -76,10 +76,12 @@ fn group_norm_mish_matches_the_primitives_in_value_and_gradient() -> Result<()> 
     Ok(())
 }
 
-#[test]
-fn group_norm_mish_gradient_matches_finite_differences() -> Result<()> {
+/// dx of `x.apply_op3(w, b, op)` weighted by a random upstream, against central differences.
+fn assert_dx_matches_finite_differences<Op>(op: Op) -> Result<()>
+where
+    Op: CustomOp3 + Copy + Send + Sync + 'static,
+{
     let (x, w, b, up) = case((2, 3, 8))?;
-    let op = GroupNormMishOp { groups: 2 };
     let loss = |x: &Tensor| -> Result<f32> {
         (x.apply_op3(w.as_tensor(), b.as_tensor(), op)? * &up)?
             .sum_all()?
@@ -94,8 +96,7 @@ fn group_norm_mish_gradient_matches_finite_differences() -> Result<()> {
     let x0 = x.as_tensor().flatten_all()?.to_vec1::<f32>()?;
     let h = 1e-2f32;
     for i in [0, 5, 11, 23, 40] {
-        let mut plus = x0.clone();
-        let mut minus = x0.clone();
+        let (mut plus, mut minus) = (x0.clone(), x0.clone());
         plus[i] += h;
         minus[i] -= h;
         let f = |v: Vec<f32>| Tensor::from_vec(v, (2, 3, 8), &Device::Cpu).and_then(|t| loss(&t));
@@ -103,11 +104,17 @@ fn group_norm_mish_gradient_matches_finite_differences() -> Result<()> {
         let err = (numeric - analytic[i]).abs();
         assert!(
             err <= 2e-2 * analytic[i].abs().max(1.0),
-            "x[{i}]: {numeric} vs {}",
+            "{}: x[{i}]: {numeric} vs {}",
+            op.name(),
             analytic[i]
         );
     }
     Ok(())
+}
+
+#[test]
+fn group_norm_mish_gradient_matches_finite_differences() -> Result<()> {
+    assert_dx_matches_finite_differences(GroupNormMishOp { groups: 2 })
 }
 
 /// LayerNorm from differentiable primitives (what `layers::LayerNorm` was before the fused op).
@@ -146,34 +153,8 @@ fn layer_norm_matches_the_primitives_in_value_and_gradient() -> Result<()> {
             );
         }
     }
-    // dx against finite differences
-    let (x, w, b, up) = case((2, 3, 8))?;
-    let loss = |x: &Tensor| -> Result<f32> {
-        (x.apply_op3(w.as_tensor(), b.as_tensor(), op)? * &up)?
-            .sum_all()?
-            .to_scalar::<f32>()
-    };
-    let grads = (x.apply_op3(&w, &b, op)? * &up)?.sum_all()?.backward()?;
-    let analytic = grads
-        .get(x.as_tensor())
-        .expect("dx")
-        .flatten_all()?
-        .to_vec1::<f32>()?;
-    let x0 = x.as_tensor().flatten_all()?.to_vec1::<f32>()?;
-    let h = 1e-2f32;
-    for i in [0, 5, 11, 23, 40] {
-        let (mut plus, mut minus) = (x0.clone(), x0.clone());
-        plus[i] += h;
-        minus[i] -= h;
-        let f = |v: Vec<f32>| Tensor::from_vec(v, (2, 3, 8), &Device::Cpu).and_then(|t| loss(&t));
-        let numeric = (f(plus)? - f(minus)?) / (2.0 * h);
-        let err = (numeric - analytic[i]).abs();
-        assert!(
-            err <= 2e-2 * analytic[i].abs().max(1.0),
-            "x[{i}]: {numeric} vs {}",
-            analytic[i]
-        );
-    }
+    assert_dx_matches_finite_differences(op)?;
+    let x = Tensor::zeros((2, 3, 8), candle_core::DType::F32, &Device::Cpu)?;
     // a weight of another width is an error, not a panic
     let w3 = Tensor::ones(3, candle_core::DType::F32, &Device::Cpu)?;
     assert!(x.apply_op3(&w3, &w3, op).is_err());
