@@ -57,11 +57,6 @@ impl AdamW {
         self.vars.iter().map(|(_, v)| v)
     }
 
-    /// Global L2 norm of the gradients of this optimiser's variables.
-    pub fn grad_norm(&self, grads: &GradStore) -> candle_core::Result<f64> {
-        Ok(self.gradients(grads)?.1)
-    }
-
     /// Each variable's gradient as flat values (None where it has none) and their global norm.
     fn gradients(&self, grads: &GradStore) -> candle_core::Result<(Vec<Option<Vec<f32>>>, f64)> {
         let mut total = 0f64;
