@@ -17,6 +17,7 @@ use crate::policy::planner::{EpisodeState, Observation, StepInput, plan_step};
 use crate::policy::{ModelConfig, Sampler};
 use anyhow::Context;
 use candle_core::{DType, Device, Tensor};
+use rayon::prelude::*;
 use serde::Serialize;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -44,6 +45,10 @@ pub struct BenchArgs {
     /// Timed repetitions per cell (the median is printed).
     #[arg(long, default_value_t = 3)]
     pub repeats: usize,
+    /// Threads for the matrix products and the probes (the floor is then both cores'). Default
+    /// 1, or `RAYON_NUM_THREADS`.
+    #[arg(long)]
+    pub threads: Option<usize>,
     /// Also write the probes and rows as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -107,17 +112,24 @@ pub fn probes() -> anyhow::Result<Probes> {
         Ok(())
     })?;
     let sgemm_gflops = 2.0 * (n * n * n) as f64 / (ms * 1e6);
-    // Sixteen independent accumulators so the loop vectorises and is not latency bound.
+    // Sixteen independent accumulators so the loop vectorises and is not latency bound; one
+    // share of the buffer per thread, as the packed kernels split their weights.
     let buf: Vec<f32> = (0..64 << 20).map(|i| (i % 7) as f32).collect();
+    let share = buf.len().div_ceil(rayon::current_num_threads());
     let mut sink = 0f32;
     let ms = time_ms(5, || {
-        let mut acc = [0f32; 16];
-        for chunk in buf.chunks_exact(16) {
-            for (a, x) in acc.iter_mut().zip(chunk) {
-                *a += x;
-            }
-        }
-        sink += acc.iter().sum::<f32>();
+        sink += buf
+            .par_chunks(share)
+            .map(|part| {
+                let mut acc = [0f32; 16];
+                for chunk in part.chunks_exact(16) {
+                    for (a, x) in acc.iter_mut().zip(chunk) {
+                        *a += x;
+                    }
+                }
+                acc.iter().sum::<f32>()
+            })
+            .sum::<f32>();
         Ok(())
     })?;
     std::hint::black_box(sink);

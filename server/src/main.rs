@@ -59,6 +59,11 @@ struct ServeArgs {
         default_value = "human"
     )]
     log_format: LogFormat,
+    /// Threads for planning's matrix products (candle's and the packed U-Net kernels'; a
+    /// batch's large products split their weight panels between them). Default 1, or
+    /// `RAYON_NUM_THREADS`.
+    #[arg(long, env = "SKILLDIFFUSER_THREADS")]
+    threads: Option<usize>,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -306,12 +311,20 @@ fn run(cli: Cli) -> anyhow::Result<()> {
 }
 
 fn main() -> ExitCode {
-    // One thread is fastest for these small kernels on 2 cores (shared/reference/rust-stack.md).
-    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        // SAFETY: set before any other thread exists.
-        unsafe { std::env::set_var("RAYON_NUM_THREADS", "1") };
+    let cli = Cli::parse();
+    let threads = match &cli.command {
+        Command::Serve(a) => a.threads,
+        Command::Bench(a) => a.threads,
+        _ => None,
+    };
+    // One thread is fastest for the trainer's small kernels on 2 cores
+    // (shared/reference/rust-stack.md); serving and bench take `--threads`.
+    let threads = threads.map(|n| n.max(1).to_string());
+    if threads.is_some() || std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        // SAFETY: set before any other thread exists (parsing the command line starts none).
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", threads.as_deref().unwrap_or("1")) };
     }
-    match run(Cli::parse()) {
+    match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");

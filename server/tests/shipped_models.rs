@@ -37,8 +37,9 @@ struct RecordedModel {
 
 #[derive(Serialize, Deserialize)]
 struct Fixture {
-    /// The kernels dispatch on AVX-512, so bit-identity holds only between machines that agree.
-    avx512f: bool,
+    /// The kernels dispatch on the vector unit (`avx512`, `avx2` with FMA, or `baseline`), so
+    /// bit-identity holds only between machines that agree.
+    vector_unit: String,
     models: BTreeMap<String, RecordedModel>,
 }
 
@@ -120,13 +121,26 @@ fn run(dir: &Path) -> RecordedModel {
     }
 }
 
+/// The library's kernel dispatch (`inference_ops::Simd::detect`), seen from outside.
+fn vector_unit() -> String {
+    use std::arch::is_x86_feature_detected as has;
+    if has!("avx512f") {
+        "avx512"
+    } else if has!("avx2") && has!("fma") {
+        "avx2"
+    } else {
+        "baseline"
+    }
+    .into()
+}
+
 fn bits(v: &[f32]) -> Vec<u32> {
     v.iter().map(|x| x.to_bits()).collect()
 }
 
 #[test]
 fn every_shipped_checkpoint_plans_as_recorded() {
-    let avx512f = std::arch::is_x86_feature_detected!("avx512f");
+    let vector_unit = vector_unit();
     let measured: BTreeMap<String, RecordedModel> = shipped_dirs()
         .iter()
         .map(|d| {
@@ -138,7 +152,7 @@ fn every_shipped_checkpoint_plans_as_recorded() {
         .collect();
     if std::env::var_os("SKILLDIFFUSER_BLESS").is_some() {
         let fixture = Fixture {
-            avx512f,
+            vector_unit: vector_unit.clone(),
             models: measured,
         };
         std::fs::write(
@@ -168,7 +182,7 @@ fn every_shipped_checkpoint_plans_as_recorded() {
                 (w.skill, w.replanned),
                 "{name} step {k}"
             );
-            if avx512f == fixture.avx512f {
+            if vector_unit == fixture.vector_unit {
                 assert_eq!(bits(&g.plan), bits(&w.plan), "{name} step {k}: plan");
                 assert_eq!(bits(&g.action), bits(&w.action), "{name} step {k}: action");
             } else {

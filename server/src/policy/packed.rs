@@ -10,8 +10,11 @@
 //! Blocking (BLIS-style, sized for a 48 KB L1 and 2 MB L2): `K` in blocks of [`KC`], `N` in
 //! panels of [`NR`] columns, `M` in tiles of [`MR`] rows; the packed layout is
 //! `[k block][panel][k in block][NR]`. The AVX-512 tile keeps `MR × NR` accumulators in 16
-//! registers; other CPUs run the same blocking with portable loops.
+//! registers; the AVX2 + FMA tile does the same arithmetic as half panels × 6-row groups (bit for
+//! bit the AVX-512 result); other CPUs run the same blocking with portable loops.
 
+use super::inference_ops::Simd;
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 /// Columns per panel: two AVX-512 registers.
@@ -20,6 +23,9 @@ pub const NR: usize = 32;
 pub const MR: usize = 12;
 /// Depth of a K block: one `KC × NR` f32 panel block is 32 KB and stays in L1 across all tiles.
 pub const KC: usize = 256;
+/// The smallest product (multiply-adds) worth splitting between threads: below it, handing the
+/// halves to the pool costs more than the second core saves.
+pub const PARALLEL_MIN_MACS: usize = 1 << 20;
 
 /// How packed weights are stored.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
@@ -107,60 +113,86 @@ impl PackedMatrix {
     }
 
     /// `out (M, N) = A · W + bias`, where row `r` of `A` is `a[row_starts[r] .. row_starts[r] + K]`.
+    ///
+    /// Inside a rayon pool of more than one thread (`serve --threads`, `bench --threads`), a
+    /// product of at least [`PARALLEL_MIN_MACS`] splits its panels between the threads: each
+    /// streams its own share of the weights, and every output element is computed by the same
+    /// instructions in the same order, so the result does not depend on the thread count.
     pub fn matmul(&self, a: &[f32], row_starts: &[usize], out: &mut [f32]) {
         let (k, n, m) = (self.k, self.n, row_starts.len());
         assert!(row_starts.iter().all(|&s| s + k <= a.len()), "row out of A");
         assert_eq!(out.len(), m * n, "out is not M×N");
         let np = n.div_ceil(NR);
-        let ldc = np * NR;
-        // Whole panels accumulate in place; a ragged N goes through a padded buffer.
-        let mut padded = Vec::new();
-        let c: &mut [f32] = if ldc == n {
-            out
-        } else {
-            padded.resize(m * ldc, 0.0);
-            &mut padded
-        };
-        let avx512 = avx512_available();
-        let mut offset = 0; // into the packed panels, in elements
-        for kb in (0..k).step_by(KC) {
-            let kc = KC.min(k - kb);
-            for p in 0..np {
-                for mb in (0..m).step_by(MR) {
-                    let rows = &row_starts[mb..(mb + MR).min(m)];
-                    let tile = Tile {
-                        a,
-                        rows,
-                        kb,
-                        kc,
-                        c: &mut c[mb * ldc + p * NR..],
-                        ldc,
-                        bias: (kb == 0).then(|| &self.bias[p * NR..(p + 1) * NR]),
-                    };
-                    match &self.panels {
-                        Panels::F32(w) => tile.run(&w[offset..offset + kc * NR], avx512),
-                        Panels::Bf16(w) => tile.run(&w[offset..offset + kc * NR], avx512),
-                    }
+        let simd = Simd::detect();
+        let threads = rayon::current_num_threads().min(np);
+        if threads > 1 && m * k * n >= PARALLEL_MIN_MACS {
+            let shares: Vec<_> = (0..threads)
+                .map(|t| np * t / threads..np * (t + 1) / threads)
+                .collect();
+            let parts: Vec<Vec<f32>> = shares
+                .par_iter()
+                .map(|panels| {
+                    let mut c = vec![0f32; m * panels.len() * NR];
+                    self.panels_into(a, row_starts, panels.clone(), &mut c, simd);
+                    c
+                })
+                .collect();
+            for (panels, c) in shares.iter().zip(&parts) {
+                let width = panels.len() * NR;
+                let j0 = panels.start * NR;
+                let cols = width.min(n - j0);
+                for (dst, src) in out.chunks_exact_mut(n).zip(c.chunks_exact(width)) {
+                    dst[j0..j0 + cols].copy_from_slice(&src[..cols]);
                 }
-                offset += kc * NR;
             }
+            return;
         }
-        if ldc != n {
-            for (dst, src) in out.chunks_exact_mut(n).zip(padded.chunks_exact(ldc)) {
+        if np * NR == n {
+            self.panels_into(a, row_starts, 0..np, out, simd);
+        } else {
+            // Whole panels accumulate in place; a ragged N goes through a padded buffer.
+            let mut padded = vec![0f32; m * np * NR];
+            self.panels_into(a, row_starts, 0..np, &mut padded, simd);
+            for (dst, src) in out.chunks_exact_mut(n).zip(padded.chunks_exact(np * NR)) {
                 dst.copy_from_slice(&src[..n]);
             }
         }
     }
-}
 
-fn avx512_available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx512f")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
+    /// Columns of `panels` into `c (M, panels·NR)`, its column 0 at the first panel's.
+    fn panels_into(
+        &self,
+        a: &[f32],
+        row_starts: &[usize],
+        panels: std::ops::Range<usize>,
+        c: &mut [f32],
+        simd: Simd,
+    ) {
+        let (k, m) = (self.k, row_starts.len());
+        let np = self.n.div_ceil(NR);
+        let ldc = panels.len() * NR;
+        for kb in (0..k).step_by(KC) {
+            let kc = KC.min(k - kb);
+            for p in panels.clone() {
+                // The packed layout is [k block][panel][k in block][NR]; earlier blocks are full.
+                let offset = kb * np * NR + p * kc * NR;
+                for mb in (0..m).step_by(MR) {
+                    let tile = Tile {
+                        a,
+                        rows: &row_starts[mb..(mb + MR).min(m)],
+                        kb,
+                        kc,
+                        c: &mut c[mb * ldc + (p - panels.start) * NR..],
+                        ldc,
+                        bias: (kb == 0).then(|| &self.bias[p * NR..(p + 1) * NR]),
+                    };
+                    match &self.panels {
+                        Panels::F32(w) => tile.run(&w[offset..offset + kc * NR], simd),
+                        Panels::Bf16(w) => tile.run(&w[offset..offset + kc * NR], simd),
+                    }
+                }
+            }
+        }
     }
 }
 
@@ -198,7 +230,7 @@ struct Tile<'a> {
 }
 
 impl Tile<'_> {
-    fn run<W: Weight>(mut self, w: &[W], avx512: bool) {
+    fn run<W: Weight>(mut self, w: &[W], simd: Simd) {
         // What the kernel reads and writes, checked here (once per tile, not per element):
         // `matmul` asserted that every row of A holds K values; these bound C and W.
         assert!(
@@ -206,11 +238,11 @@ impl Tile<'_> {
             "tile out of C"
         );
         assert!(w.len() >= self.kc * NR, "panel shorter than the K block");
-        #[cfg(target_arch = "x86_64")]
-        if avx512 {
-            // SAFETY: the CPU has AVX-512F (checked at run time by the caller); `tile`'s
-            // contract (A rows, C extent, W length) is asserted above and in `matmul`.
-            unsafe {
+        match simd {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: the CPU has AVX-512F (`Simd::detect`); `tile`'s contract (A rows, C
+            // extent, W length) is asserted above and in `matmul`.
+            Simd::Avx512 => unsafe {
                 match self.rows.len() {
                     12 => avx512::tile::<12, W>(&mut self, w),
                     11 => avx512::tile::<11, W>(&mut self, w),
@@ -225,11 +257,30 @@ impl Tile<'_> {
                     2 => avx512::tile::<2, W>(&mut self, w),
                     _ => avx512::tile::<1, W>(&mut self, w),
                 }
+            },
+            #[cfg(target_arch = "x86_64")]
+            Simd::Avx2 => {
+                // 16 ymm registers hold 6 rows × 16 columns: the tile runs as half panels
+                // × row groups of up to 6.
+                for r0 in (0..self.rows.len()).step_by(avx2::ROWS) {
+                    for half in 0..2 {
+                        // SAFETY: the CPU has AVX2 and FMA (`Simd::detect`); the contract is
+                        // asserted above and in `matmul`, and `r0 + R ≤ rows.len()`.
+                        unsafe {
+                            match (self.rows.len() - r0).min(avx2::ROWS) {
+                                6 => avx2::half_tile::<6, W>(&mut self, w, r0, half),
+                                5 => avx2::half_tile::<5, W>(&mut self, w, r0, half),
+                                4 => avx2::half_tile::<4, W>(&mut self, w, r0, half),
+                                3 => avx2::half_tile::<3, W>(&mut self, w, r0, half),
+                                2 => avx2::half_tile::<2, W>(&mut self, w, r0, half),
+                                _ => avx2::half_tile::<1, W>(&mut self, w, r0, half),
+                            }
+                        }
+                    }
+                }
             }
-            return;
+            _ => self.portable(w),
         }
-        let _ = avx512;
-        self.portable(w);
     }
 
     /// The same arithmetic without intrinsics (any CPU; also the reference the tests compare to).
@@ -326,6 +377,88 @@ mod avx512 {
     }
 }
 
+/// The AVX2 + FMA kernel: the AVX-512 tile's arithmetic (each element starts at the bias or C and
+/// takes one fused multiply-add per K row, in order), so both give bit-identical results.
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::{NR, Tile, Weight};
+    use std::arch::x86_64::*;
+
+    /// Rows per register group: 2 accumulators per row + 2 weights + 1 broadcast ≤ 16 registers.
+    pub(super) const ROWS: usize = 6;
+    const PREFETCH: usize = 32;
+
+    /// Loads 8 weights as f32 (bf16 widens by a 16-bit shift, which is exact).
+    ///
+    /// # Safety
+    /// The CPU has AVX2, and `p` points at 8 readable `W`s (unaligned is fine).
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn load8<W: Weight>(p: *const W) -> __m256 {
+        // SAFETY: the caller guarantees 8 readable elements at `p`; the loads are unaligned.
+        unsafe {
+            if W::BF16 {
+                let h = _mm_loadu_si128(p as *const __m128i);
+                _mm256_castsi256_ps(_mm256_slli_epi32::<16>(_mm256_cvtepu16_epi32(h)))
+            } else {
+                _mm256_loadu_ps(p as *const f32)
+            }
+        }
+    }
+
+    /// Rows `r0 .. r0 + R` × columns `16·half .. 16·half + 16` of the tile in 2·R registers.
+    ///
+    /// # Safety
+    /// The CPU has AVX2 and FMA; `r0 + R ≤ t.rows.len()`, `half < 2`; otherwise the AVX-512
+    /// tile's contract (`Tile::run` and `PackedMatrix::matmul` assert it).
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn half_tile<const R: usize, W: Weight>(
+        t: &mut Tile<'_>,
+        w: &[W],
+        r0: usize,
+        half: usize,
+    ) {
+        // SAFETY: every pointer below stays inside A, C, the bias or W by the contract above;
+        // the prefetches use `wrapping_add` and never dereference.
+        unsafe {
+            let col = 16 * half;
+            let c = t.c.as_mut_ptr().add(r0 * t.ldc + col);
+            let mut acc = [[_mm256_setzero_ps(); 2]; R];
+            for (r, acc) in acc.iter_mut().enumerate() {
+                let src = match t.bias {
+                    Some(b) => b.as_ptr().add(col),
+                    None => c.add(r * t.ldc) as *const f32,
+                };
+                acc[0] = _mm256_loadu_ps(src);
+                acc[1] = _mm256_loadu_ps(src.add(8));
+            }
+            let mut rows = [std::ptr::null::<f32>(); R];
+            for (r, row) in rows.iter_mut().enumerate() {
+                *row = t.a.as_ptr().add(t.rows[r0 + r] + t.kb);
+            }
+            let wp = w.as_ptr();
+            for kk in 0..t.kc {
+                // The first pass over a panel brings its weights from DRAM: ask ahead.
+                let ahead = wp.wrapping_add((kk + PREFETCH) * NR) as *const i8;
+                _mm_prefetch::<_MM_HINT_T0>(ahead);
+                if !W::BF16 {
+                    _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(64));
+                }
+                let w0 = load8(wp.add(kk * NR + col));
+                let w1 = load8(wp.add(kk * NR + col + 8));
+                for r in 0..R {
+                    let x = _mm256_set1_ps(*rows[r].add(kk));
+                    acc[r][0] = _mm256_fmadd_ps(x, w0, acc[r][0]);
+                    acc[r][1] = _mm256_fmadd_ps(x, w1, acc[r][1]);
+                }
+            }
+            for (r, acc) in acc.iter().enumerate() {
+                _mm256_storeu_ps(c.add(r * t.ldc), acc[0]);
+                _mm256_storeu_ps(c.add(r * t.ldc + 8), acc[1]);
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -374,45 +507,81 @@ mod tests {
         }
     }
 
-    #[test]
-    fn the_intrinsics_and_portable_tiles_agree() {
+    /// The tiles of every kernel this CPU has, over a K that spans two blocks.
+    fn tiles_with(simd: Simd) -> Vec<f32> {
         let mut rng = Rng::new(1);
-        let (k, n) = (300, 32);
-        let a = rng.normal_vec(8 * k);
+        let (m, k, n) = (11, 300, 32);
+        let a = rng.normal_vec(m * k);
         let w = rng.normal_vec(k * n);
         let packed = PackedMatrix::new(&w, &vec![0.5; n], k, n, WeightPrecision::F32);
         let Panels::F32(panels) = &packed.panels else {
             unreachable!()
         };
-        let rows: Vec<usize> = (0..8).map(|r| r * k).collect();
-        let run = |avx512: bool| {
-            let mut c = vec![0f32; 8 * NR];
-            let mut offset = 0;
-            for kb in (0..k).step_by(KC) {
-                let kc = KC.min(k - kb);
-                let bias = (kb == 0).then(|| &packed.bias[..NR]);
-                let tile = Tile {
-                    a: &a,
-                    rows: &rows,
-                    kb,
-                    kc,
-                    c: &mut c,
-                    ldc: NR,
-                    bias,
-                };
-                tile.run(&panels[offset..offset + kc * NR], avx512);
-                offset += kc * NR;
-            }
-            c
-        };
-        let portable = run(false);
-        let fast = run(avx512_available());
+        let rows: Vec<usize> = (0..m).map(|r| r * k).collect();
+        let mut c = vec![0f32; m * NR];
+        let mut offset = 0;
+        for kb in (0..k).step_by(KC) {
+            let kc = KC.min(k - kb);
+            let tile = Tile {
+                a: &a,
+                rows: &rows,
+                kb,
+                kc,
+                c: &mut c,
+                ldc: NR,
+                bias: (kb == 0).then(|| &packed.bias[..NR]),
+            };
+            tile.run(&panels[offset..offset + kc * NR], simd);
+            offset += kc * NR;
+        }
+        c
+    }
+
+    #[test]
+    fn the_intrinsics_and_portable_tiles_agree() {
+        let portable = tiles_with(Simd::Baseline);
+        let fast = tiles_with(Simd::detect());
         let err = portable
             .iter()
             .zip(&fast)
             .map(|(p, f)| (p - f).abs())
             .fold(0f32, f32::max);
         assert!(err < 1e-3, "{err}");
+        #[cfg(target_arch = "x86_64")]
+        if Simd::detect() == Simd::Avx512 && std::arch::is_x86_feature_detected!("avx2") {
+            assert_eq!(
+                tiles_with(Simd::Avx2),
+                fast,
+                "AVX2 and AVX-512 tiles differ"
+            );
+        }
+    }
+
+    #[test]
+    fn two_threads_give_the_one_thread_result_bit_for_bit() {
+        let mut rng = Rng::new(3);
+        // Five panels (a ragged last one) split 2 + 3, above the parallel threshold.
+        let (m, k, n) = (40, 520, 150);
+        assert!(m * k * n >= PARALLEL_MIN_MACS);
+        let a = rng.normal_vec(m * k);
+        let rows: Vec<usize> = (0..m).map(|r| r * k).collect();
+        let packed = PackedMatrix::new(
+            &rng.normal_vec(k * n),
+            &rng.normal_vec(n),
+            k,
+            n,
+            WeightPrecision::F32,
+        );
+        let with_threads = |n_threads| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(n_threads)
+                .build()
+                .unwrap();
+            let mut out = vec![0f32; m * n];
+            pool.install(|| packed.matmul(&a, &rows, &mut out));
+            out
+        };
+        assert_eq!(with_threads(1), with_threads(2));
     }
 
     #[test]
