@@ -8,7 +8,11 @@
 
 use super::packed::PackedMatrix;
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, bail};
+use rayon::prelude::*;
 use std::sync::Arc;
+
+/// The smallest GroupNorm → Mish input worth spreading over threads.
+const PARALLEL_MIN_ELEMENTS: usize = 1 << 16;
 
 fn contiguous_f32<'a>(op: &str, storage: &'a CpuStorage, layout: &Layout) -> Result<&'a [f32]> {
     let CpuStorage::F32(data) = storage else {
@@ -183,18 +187,28 @@ impl Simd {
 
 impl GroupNormMish {
     /// The op over contiguous `x (B, L, C)` into `out` of the same size.
+    ///
+    /// Samples are independent: inside a rayon pool of more than one thread, a large batch
+    /// spreads its samples over the threads (the same result, sample by sample).
     pub(crate) fn apply(&self, x: &[f32], out: &mut [f32], l: usize, c: usize) {
         let simd = Simd::detect();
-        for (sample, dst) in x.chunks_exact(l * c).zip(out.chunks_exact_mut(l * c)) {
-            match simd {
-                #[cfg(target_arch = "x86_64")]
-                // SAFETY: the CPU has AVX-512F (`Simd::detect`).
-                Simd::Avx512 => unsafe { group_norm_mish_avx512(self, sample, dst, c) },
-                #[cfg(target_arch = "x86_64")]
-                // SAFETY: the CPU has AVX2 and FMA (`Simd::detect`).
-                Simd::Avx2 => unsafe { group_norm_mish_avx2(self, sample, dst, c) },
-                _ => group_norm_mish(self, sample, dst, c),
-            }
+        let one = |(sample, dst): (&[f32], &mut [f32])| match simd {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: the CPU has AVX-512F (`Simd::detect`).
+            Simd::Avx512 => unsafe { group_norm_mish_avx512(self, sample, dst, c) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: the CPU has AVX2 and FMA (`Simd::detect`).
+            Simd::Avx2 => unsafe { group_norm_mish_avx2(self, sample, dst, c) },
+            _ => group_norm_mish(self, sample, dst, c),
+        };
+        if rayon::current_num_threads() > 1 && x.len() >= PARALLEL_MIN_ELEMENTS {
+            x.par_chunks_exact(l * c)
+                .zip(out.par_chunks_exact_mut(l * c))
+                .for_each(one);
+        } else {
+            x.chunks_exact(l * c)
+                .zip(out.chunks_exact_mut(l * c))
+                .for_each(one);
         }
     }
 }
