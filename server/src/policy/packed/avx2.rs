@@ -1,0 +1,79 @@
+//! The AVX2 + FMA kernel: the AVX-512 tile's arithmetic (each element starts at the bias or C and
+//! takes one fused multiply-add per K row, in order), so both give bit-identical results.
+
+use super::{NR, Tile, Weight};
+use std::arch::x86_64::*;
+
+/// Rows per register group: 2 accumulators per row + 2 weights + 1 broadcast ≤ 16 registers.
+pub(super) const ROWS: usize = 6;
+const PREFETCH: usize = 32;
+
+/// Loads 8 weights as f32 (bf16 widens by a 16-bit shift, which is exact).
+///
+/// # Safety
+/// The CPU has AVX2, and `p` points at 8 readable `W`s (unaligned is fine).
+#[target_feature(enable = "avx2,fma")]
+unsafe fn load8<W: Weight>(p: *const W) -> __m256 {
+    // SAFETY: the caller guarantees 8 readable elements at `p`; the loads are unaligned.
+    unsafe {
+        if W::BF16 {
+            let h = _mm_loadu_si128(p as *const __m128i);
+            _mm256_castsi256_ps(_mm256_slli_epi32::<16>(_mm256_cvtepu16_epi32(h)))
+        } else {
+            _mm256_loadu_ps(p as *const f32)
+        }
+    }
+}
+
+/// Rows `r0 .. r0 + R` × columns `16·half .. 16·half + 16` of the tile in 2·R registers.
+///
+/// # Safety
+/// The CPU has AVX2 and FMA; `r0 + R ≤ t.rows.len()`, `half < 2`; otherwise the AVX-512
+/// tile's contract (`Tile::run` and `PackedMatrix::matmul` assert it).
+#[target_feature(enable = "avx2,fma")]
+pub(super) unsafe fn half_tile<const R: usize, W: Weight>(
+    t: &mut Tile<'_>,
+    w: &[W],
+    r0: usize,
+    half: usize,
+) {
+    // SAFETY: every pointer below stays inside A, C, the bias or W by the contract above;
+    // the prefetches use `wrapping_add` and never dereference.
+    unsafe {
+        let col = 16 * half;
+        let c = t.c.as_mut_ptr().add(r0 * t.ldc + col);
+        let mut acc = [[_mm256_setzero_ps(); 2]; R];
+        for (r, acc) in acc.iter_mut().enumerate() {
+            let src = match t.bias {
+                Some(b) => b.as_ptr().add(col),
+                None => c.add(r * t.ldc) as *const f32,
+            };
+            acc[0] = _mm256_loadu_ps(src);
+            acc[1] = _mm256_loadu_ps(src.add(8));
+        }
+        let mut rows = [std::ptr::null::<f32>(); R];
+        for (r, row) in rows.iter_mut().enumerate() {
+            *row = t.a.as_ptr().add(t.rows[r0 + r] + t.kb);
+        }
+        let wp = w.as_ptr();
+        for kk in 0..t.kc {
+            // The first pass over a panel brings its weights from DRAM: ask ahead.
+            let ahead = wp.wrapping_add((kk + PREFETCH) * NR) as *const i8;
+            _mm_prefetch::<_MM_HINT_T0>(ahead);
+            if !W::BF16 {
+                _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(64));
+            }
+            let w0 = load8(wp.add(kk * NR + col));
+            let w1 = load8(wp.add(kk * NR + col + 8));
+            for r in 0..R {
+                let x = _mm256_set1_ps(*rows[r].add(kk));
+                acc[r][0] = _mm256_fmadd_ps(x, w0, acc[r][0]);
+                acc[r][1] = _mm256_fmadd_ps(x, w1, acc[r][1]);
+            }
+        }
+        for (r, acc) in acc.iter().enumerate() {
+            _mm256_storeu_ps(c.add(r * t.ldc), acc[0]);
+            _mm256_storeu_ps(c.add(r * t.ldc + 8), acc[1]);
+        }
+    }
+}

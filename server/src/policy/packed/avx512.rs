@@ -1,0 +1,73 @@
+//! The AVX-512F register tile: `MR × NR` accumulators in 2·MR zmm registers.
+
+use super::{NR, Tile, Weight};
+use std::arch::x86_64::*;
+
+/// Prefetch distance in K rows of a panel (`PREFETCH · NR` weights ahead).
+const PREFETCH: usize = 32;
+
+/// Loads 16 weights as f32 (bf16 widens by a 16-bit shift, which is exact).
+///
+/// # Safety
+/// The CPU has AVX-512F, and `p` points at 16 readable `W`s (unaligned is fine).
+#[target_feature(enable = "avx512f")]
+unsafe fn load16<W: Weight>(p: *const W) -> __m512 {
+    // SAFETY: the caller guarantees 16 readable elements at `p`; the loads are unaligned.
+    unsafe {
+        if W::BF16 {
+            let h = _mm256_loadu_si256(p as *const __m256i);
+            _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(h)))
+        } else {
+            _mm512_loadu_ps(p as *const f32)
+        }
+    }
+}
+
+/// `R` rows × 32 columns in 2·R registers.
+///
+/// # Safety
+/// The CPU has AVX-512F; `t.rows.len() == R`; every `t.rows[r] + t.kb + t.kc ≤ t.a.len()`;
+/// `t.c` holds `(R − 1)·t.ldc + NR` elements (and `t.bias`, if any, `NR`); `w` holds
+/// `t.kc · NR` weights. `Tile::run` and `PackedMatrix::matmul` assert all of these.
+#[target_feature(enable = "avx512f")]
+pub(super) unsafe fn tile<const R: usize, W: Weight>(t: &mut Tile<'_>, w: &[W]) {
+    // SAFETY: every pointer below stays inside A, C, the bias or W by the contract above;
+    // the prefetches use `wrapping_add` and never dereference.
+    unsafe {
+        let c = t.c.as_mut_ptr();
+        let mut acc = [[_mm512_setzero_ps(); 2]; R];
+        for (r, acc) in acc.iter_mut().enumerate() {
+            let src = match t.bias {
+                Some(b) => b.as_ptr(),
+                None => c.add(r * t.ldc) as *const f32,
+            };
+            acc[0] = _mm512_loadu_ps(src);
+            acc[1] = _mm512_loadu_ps(src.add(16));
+        }
+        let mut rows = [std::ptr::null::<f32>(); R];
+        for (r, row) in rows.iter_mut().enumerate() {
+            *row = t.a.as_ptr().add(t.rows[r] + t.kb);
+        }
+        let wp = w.as_ptr();
+        for kk in 0..t.kc {
+            // Weights come from DRAM once: ask for them PREFETCH rows ahead of use (a hint
+            // that never faults, so running past the end is harmless).
+            let ahead = wp.wrapping_add((kk + PREFETCH) * NR) as *const i8;
+            _mm_prefetch::<_MM_HINT_T0>(ahead);
+            if !W::BF16 {
+                _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(64));
+            }
+            let w0 = load16(wp.add(kk * NR));
+            let w1 = load16(wp.add(kk * NR + 16));
+            for r in 0..R {
+                let x = _mm512_set1_ps(*rows[r].add(kk));
+                acc[r][0] = _mm512_fmadd_ps(x, w0, acc[r][0]);
+                acc[r][1] = _mm512_fmadd_ps(x, w1, acc[r][1]);
+            }
+        }
+        for (r, acc) in acc.iter().enumerate() {
+            _mm512_storeu_ps(c.add(r * t.ldc), acc[0]);
+            _mm512_storeu_ps(c.add(r * t.ldc + 16), acc[1]);
+        }
+    }
+}

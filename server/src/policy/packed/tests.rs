@@ -1,0 +1,130 @@
+use super::*;
+use crate::policy::rng::Rng;
+
+fn naive(a: &[f32], rows: &[usize], w: &[f32], b: &[f32], k: usize, n: usize) -> Vec<f32> {
+    let mut out = vec![0f32; rows.len() * n];
+    for (r, &s) in rows.iter().enumerate() {
+        for j in 0..n {
+            let dot: f64 = (0..k).map(|kk| (a[s + kk] * w[kk * n + j]) as f64).sum();
+            out[r * n + j] = dot as f32 + b[j];
+        }
+    }
+    out
+}
+
+#[test]
+fn matches_a_naive_product_on_ragged_shapes_with_overlapping_rows() {
+    let mut rng = Rng::new(7);
+    // K spans several blocks with a ragged tail, N a ragged last panel, M a ragged last tile.
+    for &(m, k, n) in &[(1, 5, 3), (13, 600, 70), (16, 256, 32), (9, 257, 33)] {
+        let a = rng.normal_vec(m * 3 + k); // row r starts at 3r: rows overlap like im2col
+        let rows: Vec<usize> = (0..m).map(|r| 3 * r).collect();
+        let w = rng.normal_vec(k * n);
+        let b = rng.normal_vec(n);
+        let want = naive(&a, &rows, &w, &b, k, n);
+        for precision in [WeightPrecision::F32, WeightPrecision::Bf16] {
+            let packed = PackedMatrix::new(&w, &b, k, n, precision);
+            let mut got = vec![0f32; m * n];
+            packed.matmul(&a, &rows, &mut got);
+            // bf16 keeps 8 significant bits: ≤ 2⁻⁹ relative per weight; the sum grows like √K.
+            let tol = match precision {
+                WeightPrecision::F32 => 1e-4 * (k as f32).sqrt(),
+                WeightPrecision::Bf16 => 1e-2 * (k as f32).sqrt(),
+            };
+            let err = got
+                .iter()
+                .zip(&want)
+                .map(|(g, w)| (g - w).abs())
+                .fold(0f32, f32::max);
+            assert!(
+                err < tol,
+                "{m}×{k}×{n} {precision:?}: max error {err} ≥ {tol}"
+            );
+        }
+    }
+}
+
+/// The tiles of every kernel this CPU has, over a K that spans two blocks.
+fn tiles_with(simd: Simd) -> Vec<f32> {
+    let mut rng = Rng::new(1);
+    let (m, k, n) = (11, 300, 32);
+    let a = rng.normal_vec(m * k);
+    let w = rng.normal_vec(k * n);
+    let packed = PackedMatrix::new(&w, &vec![0.5; n], k, n, WeightPrecision::F32);
+    let Panels::F32(panels) = &packed.panels else {
+        unreachable!()
+    };
+    let rows: Vec<usize> = (0..m).map(|r| r * k).collect();
+    let mut c = vec![0f32; m * NR];
+    let mut offset = 0;
+    for kb in (0..k).step_by(KC) {
+        let kc = KC.min(k - kb);
+        let tile = Tile {
+            a: &a,
+            rows: &rows,
+            kb,
+            kc,
+            c: &mut c,
+            ldc: NR,
+            bias: (kb == 0).then(|| &packed.bias[..NR]),
+        };
+        tile.run(&panels[offset..offset + kc * NR], simd);
+        offset += kc * NR;
+    }
+    c
+}
+
+#[test]
+fn the_intrinsics_and_portable_tiles_agree() {
+    let portable = tiles_with(Simd::Baseline);
+    let fast = tiles_with(Simd::detect());
+    let err = portable
+        .iter()
+        .zip(&fast)
+        .map(|(p, f)| (p - f).abs())
+        .fold(0f32, f32::max);
+    assert!(err < 1e-3, "{err}");
+    #[cfg(target_arch = "x86_64")]
+    if Simd::detect() == Simd::Avx512 && std::arch::is_x86_feature_detected!("avx2") {
+        assert_eq!(
+            tiles_with(Simd::Avx2),
+            fast,
+            "AVX2 and AVX-512 tiles differ"
+        );
+    }
+}
+
+#[test]
+fn two_threads_give_the_one_thread_result_bit_for_bit() {
+    let mut rng = Rng::new(3);
+    // Five panels (a ragged last one) split 2 + 3, above the parallel threshold.
+    let (m, k, n) = (40, 520, 150);
+    assert!(m * k * n >= PARALLEL_MIN_MACS);
+    let a = rng.normal_vec(m * k);
+    let rows: Vec<usize> = (0..m).map(|r| r * k).collect();
+    let packed = PackedMatrix::new(
+        &rng.normal_vec(k * n),
+        &rng.normal_vec(n),
+        k,
+        n,
+        WeightPrecision::F32,
+    );
+    let with_threads = |n_threads| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(n_threads)
+            .build()
+            .unwrap();
+        let mut out = vec![0f32; m * n];
+        pool.install(|| packed.matmul(&a, &rows, &mut out));
+        out
+    };
+    assert_eq!(with_threads(1), with_threads(2));
+}
+
+#[test]
+fn bf16_rounds_to_nearest_even() {
+    assert_eq!(from_bf16(to_bf16(1.0)), 1.0);
+    assert_eq!(from_bf16(to_bf16(1.0 + 1.0 / 256.0)), 1.0); // tie → even
+    assert_eq!(from_bf16(to_bf16(1.0 + 3.0 / 256.0)), 1.0 + 4.0 / 256.0);
+    assert!(from_bf16(to_bf16(f32::NAN)).is_nan());
+}
