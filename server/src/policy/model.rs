@@ -2,7 +2,7 @@
 //!
 //! Weight names: `obs_encoder.*`, `skill_predictor.*`, `vq.*` (SkillDiffuser) or
 //! `language_mlp.*` (the baselines), `unet.*` (trained weights), `ema_unet.*` (their EMA, used
-//! for sampling), `inverse_dynamics.*`, `normalizer.{latent,action,delta}.*`.
+//! for sampling), `inverse_dynamics.*`, `normalizer.{latent,action,delta,language}.*`.
 
 use super::config::ModelConfig;
 use super::encoders::ObservationEncoder;
@@ -41,6 +41,8 @@ pub mod names {
     pub const ACTION_LIMITS: &str = "normalizer.action";
     /// Scale of the plan displacements.
     pub const DELTA_LIMITS: &str = "normalizer.delta";
+    /// Spread of the mean language token over the training instructions (mean ± std).
+    pub const LANGUAGE_SPREAD: &str = "normalizer.language";
 
     /// `name` under `prefix`, as the store spells it.
     pub fn under(prefix: &str, name: &str) -> String {
@@ -110,6 +112,22 @@ pub enum Policy {
     Flat(LanguageMlp),
 }
 
+/// The skill predictor, reading the stored language spread if its config standardises.
+fn skill_predictor(cfg: &ModelConfig, vb: &VarBuilder) -> Result<SkillPredictor> {
+    let (lang, sp) = (cfg.language.hidden_size, &cfg.skill_predictor);
+    let predictor = SkillPredictor::new(
+        lang,
+        cfg.observation.latent_dim(),
+        sp,
+        vb.pp(names::SKILL_PREDICTOR),
+    )?;
+    Ok(if sp.language_skip && sp.standardise_language {
+        predictor.with_language_spread(LimitsNormalizer::new(lang, vb.pp(names::LANGUAGE_SPREAD))?)
+    } else {
+        predictor
+    })
+}
+
 /// All modules of the method.
 pub struct SkillDiffuser {
     /// The configuration it was built from.
@@ -157,12 +175,7 @@ impl SkillDiffuser {
         };
         let policy = match cfg.planner {
             PlannerKind::SkillDiffuser => planner(Condition::Skills {
-                predictor: SkillPredictor::new(
-                    cfg.language.hidden_size,
-                    d,
-                    &cfg.skill_predictor,
-                    vb.pp(names::SKILL_PREDICTOR),
-                )?,
+                predictor: skill_predictor(cfg, &vb)?,
                 vq: VectorQuantizer::new(s, &cfg.vq, vb.pp(names::VQ))?,
             })?,
             PlannerKind::LangDiffuser => planner(Condition::Language(language_mlp(s)?))?,

@@ -5,6 +5,7 @@
 //! Unlike the public code, padded language tokens and padded history slots are masked out.
 
 use super::layers::{LayerNorm, dropout, masked_mean};
+use super::normalizer::LimitsNormalizer;
 use super::rng::Rng;
 use candle_core::{D, DType, Module, Result, Tensor};
 use candle_nn::{Embedding, Linear, VarBuilder};
@@ -33,6 +34,11 @@ pub struct SkillPredictorConfig {
     /// Add a linear read-out of the mean language token to z̃, so the instruction reaches the
     /// skill directly and the history adds to it (docs/method.md measures it; off = the paper).
     pub language_skip: bool,
+    /// With `language_skip`: standardise the mean language token per dimension over the training
+    /// instructions before the skip's LayerNorm (`normalizer.language`, fitted by the trainer),
+    /// so instructions that share most of their words ("open" / "close the drawer") enter the
+    /// skip as far apart as they differ, not as close as their shared words make them.
+    pub standardise_language: bool,
 }
 
 impl Default for SkillPredictorConfig {
@@ -47,6 +53,7 @@ impl Default for SkillPredictorConfig {
             max_timestep: 200,
             skill_dim: 128,
             language_skip: false,
+            standardise_language: false,
         }
     }
 }
@@ -167,6 +174,8 @@ pub struct SkillPredictor {
     /// on the scale of the transformer's (LayerNorm'd) read-out from the first step, so the
     /// codebook's k-means initialisation sees instructions apart, not only states.
     lang_skip: Option<(LayerNorm, Linear)>,
+    /// `standardise_language`: the training instructions' spread of the mean language token.
+    lang_spread: Option<LimitsNormalizer>,
     cfg: SkillPredictorConfig,
 }
 
@@ -208,8 +217,16 @@ impl SkillPredictor {
             } else {
                 None
             },
+            lang_spread: None,
             cfg: cfg.clone(),
         })
+    }
+
+    /// Reads the language skip's input through `spread` (the model passes the stored
+    /// `normalizer.language` when `standardise_language` is set).
+    pub fn with_language_spread(mut self, spread: LimitsNormalizer) -> Self {
+        self.lang_spread = Some(spread);
+        self
     }
 
     /// Continuous skills z̃ `(B, skill_dim)`, read at the last state token. Dropout is on when
@@ -249,7 +266,11 @@ impl SkillPredictor {
         let z = self.head.forward(&last)?;
         match &self.lang_skip {
             Some((ln, skip)) => {
-                z + skip.forward(&ln.forward(&masked_mean(&inp.lang, &inp.lang_mask)?)?)?
+                let mut pooled = masked_mean(&inp.lang, &inp.lang_mask)?;
+                if let Some(spread) = &self.lang_spread {
+                    pooled = spread.normalize(&pooled)?;
+                }
+                z + skip.forward(&ln.forward(&pooled)?)?
             }
             None => Ok(z),
         }
@@ -259,6 +280,7 @@ impl SkillPredictor {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::policy::normalizer::Limits;
     use crate::policy::params::ParamStore;
     use candle_core::Device;
 
@@ -332,6 +354,65 @@ mod tests {
         let (za, zb) = (sp.forward(&a, None)?, sp.forward(&b, None)?);
         let diff = (za - zb)?.abs()?.max_all()?.to_scalar::<f32>()?;
         assert!(diff < 1e-5, "{diff}");
+        Ok(())
+    }
+
+    #[test]
+    fn a_standardised_skip_puts_near_instructions_apart() -> Result<()> {
+        // Two instructions 1% apart on a large shared token: the skip's LayerNorm alone keeps
+        // them 1% apart; standardised over the pair, they are as far apart as two unrelated ones.
+        let store = ParamStore::new(0);
+        let cfg = SkillPredictorConfig {
+            dim: 16,
+            heads: 4,
+            mlp_dim: 32,
+            context: 3,
+            language_skip: true,
+            standardise_language: true,
+            ..Default::default()
+        };
+        let shared: Vec<f32> = Rng::new(3).normal_vec(6).iter().map(|v| 10.0 * v).collect();
+        let nudge: Vec<f32> = Rng::new(4).normal_vec(6).iter().map(|v| 0.1 * v).collect();
+        let lang = |sign: f32| -> Vec<f32> {
+            shared
+                .iter()
+                .zip(&nudge)
+                .map(|(s, n)| s + sign * n)
+                .collect()
+        };
+        let spread = Limits {
+            lo: shared
+                .iter()
+                .zip(&nudge)
+                .map(|(s, n)| s - n.abs())
+                .collect(),
+            hi: shared
+                .iter()
+                .zip(&nudge)
+                .map(|(s, n)| s + n.abs())
+                .collect(),
+        };
+        spread.store_into(&store, "spread")?;
+        let plain = SkillPredictor::new(6, 4, &cfg, store.var_builder().pp("sp"))?;
+        let spread = LimitsNormalizer::new(6, store.var_builder().pp("spread"))?;
+        let standardised = SkillPredictor::new(6, 4, &cfg, store.var_builder().pp("sp"))?
+            .with_language_spread(spread);
+        let gap = |sp: &SkillPredictor| -> Result<f32> {
+            let mut z = Vec::new();
+            for sign in [-1.0, 1.0] {
+                let mut inp = inputs(1, 0)?;
+                inp.lang = Tensor::from_vec(lang(sign), (1, 1, 6), &Device::Cpu)?;
+                z.push(sp.forward(&inp, None)?);
+            }
+            let d = (&z[0] - &z[1])?
+                .sqr()?
+                .sum_all()?
+                .sqrt()?
+                .to_scalar::<f32>()?;
+            Ok(d / z[0].sqr()?.sum_all()?.sqrt()?.to_scalar::<f32>()?)
+        };
+        let (before, after) = (gap(&plain)?, gap(&standardised)?);
+        assert!(after > 10.0 * before && after > 0.1, "{before} → {after}");
         Ok(())
     }
 }

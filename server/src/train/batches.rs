@@ -7,6 +7,8 @@
 //! instruction. Inverse dynamics trains on (s_t, the last k scaled displacements before t, scaled
 //! s_{t+1} − s_t) → a_t; steps before the episode's start repeat its first latent (at rest).
 
+use crate::policy::layers::masked_mean;
+use crate::policy::normalizer::Limits;
 use crate::policy::rng::Rng;
 use crate::policy::skill_predictor::SkillInputs;
 use candle_core::{Device, Result, Tensor};
@@ -29,6 +31,30 @@ pub struct InstructionTable {
     pub tokens: Tensor,
     /// `(U, L)` u32.
     pub mask: Tensor,
+}
+
+impl InstructionTable {
+    /// The spread of each instruction's mean token over the distinct instructions, as limits
+    /// mean ± std per dimension. A std below a tenth of the average is raised to it, so a
+    /// dimension the training instructions barely vary in cannot blow up an unseen phrasing;
+    /// with a single instruction every std is 1 (the spread only centres).
+    pub fn language_spread(&self) -> Result<Limits> {
+        let pooled = masked_mean(&self.tokens, &self.mask)?.to_vec2::<f32>()?;
+        let (n, d) = (pooled.len() as f32, self.tokens.dim(2)?);
+        let mean: Vec<f32> = (0..d)
+            .map(|j| pooled.iter().map(|r| r[j]).sum::<f32>() / n)
+            .collect();
+        let std: Vec<f32> = (0..d)
+            .map(|j| (pooled.iter().map(|r| (r[j] - mean[j]).powi(2)).sum::<f32>() / n).sqrt())
+            .collect();
+        let average = std.iter().sum::<f32>() / d as f32;
+        let floor = if average > 1e-6 { 0.1 * average } else { 1.0 };
+        let std: Vec<f32> = std.into_iter().map(|s| s.max(floor)).collect();
+        Ok(Limits {
+            lo: mean.iter().zip(&std).map(|(m, s)| m - s).collect(),
+            hi: mean.iter().zip(&std).map(|(m, s)| m + s).collect(),
+        })
+    }
 }
 
 /// The whole training set.
@@ -225,5 +251,38 @@ impl LatentData {
             inv_actions: Tensor::from_vec(act, (b, a), &dev)?,
             window_actions: Tensor::from_vec(wact, (b, a), &dev)?,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_language_spread_standardises_what_instructions_share() -> Result<()> {
+        // Three instructions of two real tokens (a padding token after the third's), 3 dims:
+        // dim 0 differs a little between them on a large shared value, dim 1 is the same in all,
+        // dim 2 differs only in the padding token (which must not count).
+        let tok = |a: f32, pad: f32| [[10.0 + a, 5.0, 1.0], [10.0 + a, 5.0, 1.0], [0.0, 0.0, pad]];
+        let rows = [tok(-0.1, 0.0), tok(0.0, 0.0), tok(0.1, 99.0)];
+        let flat: Vec<f32> = rows.iter().flatten().flatten().copied().collect();
+        let table = InstructionTable {
+            tokens: Tensor::from_vec(flat, (3, 3, 3), &Device::Cpu)?,
+            mask: Tensor::new(&[[1u32, 1, 0], [1, 1, 0], [1, 1, 0]], &Device::Cpu)?,
+        };
+        let spread = table.language_spread()?;
+        let z: Vec<Vec<f32>> = [-0.1f32, 0.0, 0.1]
+            .iter()
+            .map(|a| spread.normalize(&[10.0 + a, 5.0, 1.0]))
+            .collect();
+        let sd = (2.0f32 / 3.0).sqrt();
+        for (zi, want) in z.iter().zip([-1.0 / sd, 0.0, 1.0 / sd]) {
+            assert!((zi[0] - want).abs() < 1e-3, "{z:?}");
+            assert!(
+                zi[1].abs() < 1e-4 && zi[2].abs() < 1e-4,
+                "shared dims centre: {z:?}"
+            );
+        }
+        Ok(())
     }
 }

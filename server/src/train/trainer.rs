@@ -184,6 +184,11 @@ fn prepare_data(
         });
     }
     let table = instruction_table(encoder, &instructions)?;
+    if model_cfg.skill_predictor.standardise_language {
+        table
+            .language_spread()?
+            .store_into(store, names::LANGUAGE_SPREAD)?;
+    }
     let pretrained = job
         .image_encoder
         .clone()
