@@ -19,10 +19,14 @@ from pathlib import Path
 
 # (suite, run directory, label) per comparison set
 RUNS = {"images": [
-    ("mt10", "mt10-image", "SkillDiffuser (EfficientNet + PCA)"),
-    ("mt10", "mt10-image-dead-code", "SkillDiffuser + dead-code restarts"),
+    ("mt10", "mt10-image", "SkillDiffuser (EfficientNet + PCA; planner sees the latent, language skip)"),
     ("mt10", "mt10-image-lang-diffuser", "Lang Diffuser"),
     ("mt10", "mt10-image-flat-bc", "flat BC"),
+    # Before: 982 demonstrations, 2,500 steps, the planner blind to the observation.
+    ("mt10", "mt10-image-2500", "SkillDiffuser, shipped before (2,500 steps)"),
+    ("mt10", "mt10-image-dead-code", "SkillDiffuser + dead-code restarts (2,500 steps)"),
+    ("mt10", "mt10-image-lang-diffuser-2500", "Lang Diffuser (2,500 steps)"),
+    ("mt10", "mt10-image-flat-bc-2500", "flat BC (2,500 steps)"),
     ("mt10", "mt10-state", "SkillDiffuser, state (reference)"),
     ("mt10", "mt10-ref-random", "random policy"),
     ("mt10", "mt10-ref-expert", "scripted experts"),
