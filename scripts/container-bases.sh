@@ -19,10 +19,13 @@ RUST_IMAGE="docker.io/library/rust:${RUST_VERSION%.*}-bookworm"
 PYTHON_IMAGE="docker.io/library/python:3.11-slim-bookworm"
 
 install_podman() {
-  if ! command -v podman >/dev/null || ! command -v runc >/dev/null || ! command -v debootstrap >/dev/null; then
+  # netavark + aardvark-dns, not the CNI plugins apt picks first for podman's network stack:
+  # without a DNS plugin the CNI bridge does not resolve container names (`--network-alias`).
+  if ! command -v podman >/dev/null || ! command -v runc >/dev/null || ! command -v debootstrap >/dev/null \
+      || [[ ! -x /usr/lib/podman/aardvark-dns ]]; then
     apt-get update -qq
     DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
-      podman runc debootstrap fuse-overlayfs uidmap >/dev/null
+      podman runc debootstrap fuse-overlayfs uidmap netavark aardvark-dns >/dev/null
   fi
   # crun (podman's default) fails on this host's cgroup-v1 mounts; podman's default ulimits
   # exceed what the sandbox may set (setrlimit: Operation not permitted).
@@ -30,6 +33,9 @@ install_podman() {
     mkdir -p /etc/containers
     printf '[containers]\ndefault_ulimits = []\npids_limit = 0\n\n[engine]\nruntime = "runc"\n' \
       > /etc/containers/containers.conf
+  fi
+  if ! grep -q '^network_backend' /etc/containers/containers.conf; then
+    printf '\n[network]\nnetwork_backend = "netavark"\n' >> /etc/containers/containers.conf
   fi
 }
 

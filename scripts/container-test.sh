@@ -18,6 +18,9 @@ SERVER=skilldiffuser-test-server
 OUT="$(mktemp -d)"
 step() { echo "container test: $*"; }
 
+# Podman runs each replica as a pod that publishes the container ports on the host: one fits.
+one_replica() { sed 's/^  replicas: .*/  replicas: 1/' deploy/k8s/deployment.yaml; }
+
 cleanup() {
   podman rm -f "$SERVER" >/dev/null 2>&1 || true
   podman network rm -f "$NET" >/dev/null 2>&1 || true
@@ -25,9 +28,6 @@ cleanup() {
 }
 trap 'cleanup; rm -rf "$OUT"' EXIT
 cleanup
-
-# Podman runs each replica as a pod that publishes the container ports on the host: one fits.
-one_replica() { sed 's/^  replicas: .*/  replicas: 1/' deploy/k8s/deployment.yaml; }
 
 # Polls "$@" once a second until it succeeds; fails after $1 seconds.
 wait_for() {
