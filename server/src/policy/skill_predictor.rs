@@ -322,6 +322,18 @@ mod tests {
         Ok(())
     }
 
+    /// A predictor small enough to test, over a history of 3.
+    fn small(language_skip: bool) -> SkillPredictorConfig {
+        SkillPredictorConfig {
+            dim: 16,
+            heads: 4,
+            mlp_dim: 32,
+            context: 3,
+            language_skip,
+            ..Default::default()
+        }
+    }
+
     #[test]
     fn padding_is_masked_out() -> Result<()> {
         padding_is_masked_out_with(false)?;
@@ -330,14 +342,7 @@ mod tests {
 
     fn padding_is_masked_out_with(language_skip: bool) -> Result<()> {
         let store = ParamStore::new(0);
-        let cfg = SkillPredictorConfig {
-            dim: 16,
-            heads: 4,
-            mlp_dim: 32,
-            context: 3,
-            language_skip,
-            ..Default::default()
-        };
+        let cfg = small(language_skip);
         let sp = SkillPredictor::new(6, 4, &cfg, store.var_builder())?;
         let a = inputs(5, 0)?;
         // The same tokens with two garbage padding tokens inserted before the states.
@@ -363,13 +368,8 @@ mod tests {
         // them 1% apart; standardised over the pair, they are as far apart as two unrelated ones.
         let store = ParamStore::new(0);
         let cfg = SkillPredictorConfig {
-            dim: 16,
-            heads: 4,
-            mlp_dim: 32,
-            context: 3,
-            language_skip: true,
             standardise_language: true,
-            ..Default::default()
+            ..small(true)
         };
         let shared: Vec<f32> = Rng::new(3).normal_vec(6).iter().map(|v| 10.0 * v).collect();
         let nudge: Vec<f32> = Rng::new(4).normal_vec(6).iter().map(|v| 0.1 * v).collect();

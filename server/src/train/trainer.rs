@@ -173,16 +173,7 @@ fn prepare_data(
             job.data.display()
         );
     }
-    // Distinct instructions in first-seen order (varied phrasings give ~10k of them).
-    let mut instructions: Vec<String> = Vec::new();
-    let mut index: HashMap<&str, usize> = HashMap::new();
-    for &i in &chosen {
-        let s = ds.manifest.episodes[i].instruction.as_str();
-        index.entry(s).or_insert_with(|| {
-            instructions.push(s.to_owned());
-            instructions.len() - 1
-        });
-    }
+    let (instructions, index) = distinct_instructions(ds, &chosen);
     let table = instruction_table(encoder, &instructions)?;
     if model_cfg.skill_predictor.standardise_language {
         table
@@ -318,6 +309,24 @@ impl Run {
             last,
         })
     }
+}
+
+/// Distinct instructions of the chosen episodes in first-seen order (varied phrasings give ~10k
+/// of them), and each one's index.
+fn distinct_instructions<'a>(
+    ds: &'a Dataset,
+    chosen: &[usize],
+) -> (Vec<String>, HashMap<&'a str, usize>) {
+    let mut instructions: Vec<String> = Vec::new();
+    let mut index: HashMap<&str, usize> = HashMap::new();
+    for &i in chosen {
+        let s = ds.manifest.episodes[i].instruction.as_str();
+        index.entry(s).or_insert_with(|| {
+            instructions.push(s.to_owned());
+            instructions.len() - 1
+        });
+    }
+    (instructions, index)
 }
 
 fn instruction_table(
