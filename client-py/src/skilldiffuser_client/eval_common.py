@@ -62,7 +62,7 @@ def server_info(address: str) -> PolicyInfo:
     client = connect(address)
     try:
         try:
-            client.wait_ready(timeout=60)
+            client.wait_ready()
         except TimeoutError as e:
             raise RuntimeError(f"no SkillDiffuser policy server is SERVING at {address} ({e}); "
                                "start one with `skilldiffuser serve --checkpoint DIR`") from e
