@@ -6,7 +6,9 @@ planned hand displacement between consecutive plan latents (index 0 is the curre
 whose first step is much smaller than its later ones makes frequent replanning slow (docs/method.md,
 "Replanning"); and plan tracking: how far the observed hand is from the planned one k steps after a
 replan, against how far the plan moves it. Tracking error far below the planned motion means the
-actions execute the plans, so what fails is the plans.
+actions execute the plans, so what fails is the plans. For an image model (whose latents are not
+the hand) it prints the actions and how far the hand actually moves per step, from the
+simulator's state; plan tracking needs a state model.
 
     python3 scripts/probe_actions.py --server 127.0.0.1:50051 [--episodes 4] [--json OUT]
 """
@@ -29,35 +31,48 @@ STEPS = 20  # the suite's episode length
 def probe(address: str, episodes: int, seed: int) -> dict:
     client = PolicyClient(address)
     client.wait_ready()
+    info = client.info()
+    image = info.observation_kind == "image"
     by_k: dict[int, list[float]] = {}
+    hand_steps: list[float] = []  # |Δ hand| per step, from the simulator's state
     planned: list[np.ndarray] = []
     tracking: dict[int, list[tuple[float, float]]] = {}  # k → (|observed − planned|, |planned − start|)
     successes = 0
     for ti, task in enumerate(TASKS):
         for e in range(episodes):
-            env = LorelSawyerEnv(task)
-            obs, _ = env.reset(seed=seed + 100 * ti + e)
+            env = (LorelSawyerEnv(task, observation="image", size=int(info.observation_shape[0]))
+                   if image else LorelSawyerEnv(task))
+            obs, reset_info = env.reset(seed=seed + 100 * ti + e)
+            hand = reset_info["state"][HAND]
             with client.episode(env.instruction, seed=e) as ep:
                 k, plan = 0, None
                 for _ in range(STEPS):
                     r = ep.plan(obs)
-                    if r.replanned:
+                    if r.replanned and not image:
                         k, plan = 0, r.planned_latents[:, HAND]
                         planned.append(np.abs(np.diff(plan, axis=0)).mean(axis=1))
                     elif plan is not None and k < len(plan):
-                        tracking.setdefault(k, []).append(
+                        tracking.setdefault(k, []).append(  # the state's hand is obs[HAND]
                             (float(np.linalg.norm(obs[HAND] - plan[k])), float(np.linalg.norm(plan[k] - plan[0]))))
+                    if r.replanned:
+                        k = 0
                     by_k.setdefault(k, []).append(float(np.abs(r.action[HAND]).mean()))
-                    obs, _, done, _, _ = env.step(r.action)
+                    obs, _, done, _, step_info = env.step(r.action)
+                    hand_steps.append(float(np.linalg.norm(step_info["state"][HAND] - hand)))
+                    hand = step_info["state"][HAND]
                     k += 1
                     if done:
                         successes += 1
                         break
+            env.close()
     client.close()
     return {
         "episodes": episodes * len(TASKS), "successes": successes, "random_mean_abs_action": 0.5,
+        "mean_abs_action": float(np.mean([x for v in by_k.values() for x in v])),
         "mean_abs_action_by_steps_since_replan": {k: float(np.mean(v)) for k, v in sorted(by_k.items())},
-        "planned_hand_step_by_index": [float(x) for x in np.mean(planned, axis=0)],
+        "observation": info.observation_kind,
+        "mean_hand_step_m": float(np.mean(hand_steps)),
+        "planned_hand_step_by_index": [float(x) for x in np.mean(planned, axis=0)] if planned else [],
         "tracking_by_steps_since_replan": {k: {"hand_error_m": float(np.mean([e for e, _ in v])),
                                                "planned_motion_m": float(np.mean([m for _, m in v]))}
                                            for k, v in sorted(tracking.items())},
@@ -73,8 +88,9 @@ def main() -> None:
     args = p.parse_args()
     r = probe(args.server, args.episodes, args.seed)
     print(f"{r['successes']}/{r['episodes']} successes")
-    print("mean |action xyz| by steps since replan (random: 0.5):",
+    print(f"mean |action xyz| {r['mean_abs_action']:.3f}; by steps since replan (random: 0.5):",
           " ".join(f"{k}: {v:.3f}" for k, v in r["mean_abs_action_by_steps_since_replan"].items()))
+    print(f"mean |Δ hand| per step (simulator): {r['mean_hand_step_m']:.4f} m")
     print("planned |Δ hand| by plan index:", " ".join(f"{x:.4f}" for x in r["planned_hand_step_by_index"]))
     print("k steps after a replan, |observed − planned hand| / |planned hand − start| (m):",
           " ".join(f"{k}: {v['hand_error_m']:.3f}/{v['planned_motion_m']:.3f}"

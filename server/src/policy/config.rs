@@ -131,6 +131,17 @@ impl ModelConfig {
             "model.action_low/action_high must have action_dim = {} values",
             self.action_dim
         );
+        let gain = &self.inverse_dynamics.gain;
+        ensure!(
+            gain.is_empty() || gain.len() == self.action_dim,
+            "model.inverse_dynamics.gain must be empty or have action_dim = {} values, got {}",
+            self.action_dim,
+            gain.len()
+        );
+        ensure!(
+            gain.iter().all(|g| g.is_finite() && *g > 0.0),
+            "model.inverse_dynamics.gain must be positive and finite, got {gain:?}"
+        );
         ensure!(
             self.action_low
                 .iter()
@@ -166,5 +177,25 @@ impl ModelConfig {
             .validate(self.horizon)
             .map_err(|e| anyhow::anyhow!("model.{e}"))?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_action_gain_needs_one_positive_value_per_action_dimension() {
+        let with_gain = |gain: Vec<f32>| {
+            let mut cfg = ModelConfig::default();
+            cfg.inverse_dynamics.gain = gain;
+            cfg.validate()
+        };
+        assert!(with_gain(Vec::new()).is_ok());
+        assert!(with_gain(vec![4.0, 4.0, 4.0, 1.0, 1.0]).is_ok());
+        let short = with_gain(vec![4.0]).unwrap_err().to_string();
+        assert!(short.contains("model.inverse_dynamics.gain"), "{short}");
+        assert!(with_gain(vec![4.0, 4.0, 4.0, 1.0, 0.0]).is_err());
+        assert!(with_gain(vec![4.0, 4.0, 4.0, 1.0, f32::NAN]).is_err());
     }
 }

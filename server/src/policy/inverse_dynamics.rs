@@ -24,6 +24,13 @@ pub struct InverseDynamicsConfig {
     pub layers: usize,
     /// Past observed displacements Ψ also reads (0: only s_t and the planned next latent).
     pub history: usize,
+    /// An inference setting: Ψ's normalised action is multiplied by this, per dimension (about
+    /// the middle of the action range), before it is un-normalised and clipped; empty = 1. Why:
+    /// where a transition does not determine its action (LOReL-style images: the hand lags the
+    /// invisible mocap target), a regressor trained with MSE predicts a shrunk action — the right
+    /// direction at a fraction of the size (docs/images.md measures it).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub gain: Vec<f32>,
 }
 
 impl Default for InverseDynamicsConfig {
@@ -32,6 +39,16 @@ impl Default for InverseDynamicsConfig {
             hidden_dim: 256,
             layers: 2,
             history: 0,
+            gain: Vec::new(),
+        }
+    }
+}
+
+impl InverseDynamicsConfig {
+    /// Applies [`Self::gain`] to one normalised action in place.
+    pub fn apply_gain(&self, action: &mut [f32]) {
+        for (a, g) in action.iter_mut().zip(&self.gain) {
+            *a *= g;
         }
     }
 }
@@ -103,5 +120,18 @@ mod tests {
         let diff = (a - b)?.abs()?.max_all()?.to_scalar::<f32>()?;
         assert!(diff > 1e-4, "the past displacements must change the action");
         Ok(())
+    }
+
+    #[test]
+    fn the_gain_scales_each_dimension_and_defaults_to_one() {
+        let mut a = [0.1f32, -0.2, 0.5];
+        InverseDynamicsConfig::default().apply_gain(&mut a);
+        assert_eq!(a, [0.1, -0.2, 0.5]);
+        let cfg = InverseDynamicsConfig {
+            gain: vec![4.0, 4.0, 1.0],
+            ..Default::default()
+        };
+        cfg.apply_gain(&mut a);
+        assert_eq!(a, [0.4, -0.8, 0.5]);
     }
 }

@@ -311,7 +311,8 @@ fn observe(
     Ok((latents, states, replan))
 }
 
-/// Un-normalises and clips the actions, un-normalises the plans and advances every episode.
+/// Applies the action gain, un-normalises and clips the actions, un-normalises the plans and
+/// advances every episode.
 fn advance(
     model: &SkillDiffuser,
     states: Vec<EpisodeState>,
@@ -325,7 +326,8 @@ fn advance(
         .into_iter()
         .zip(actions)
         .zip(&flags)
-        .map(|((mut s, a), &replanned)| {
+        .map(|((mut s, mut a), &replanned)| {
+            model.cfg.inverse_dynamics.apply_gain(&mut a);
             let action: Vec<f32> = action_limits
                 .unnormalize(&a)
                 .iter()
