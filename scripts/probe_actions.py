@@ -10,7 +10,11 @@ actions execute the plans, so what fails is the plans. For an image model (whose
 the hand) it prints the actions and how far the hand actually moves per step, from the
 simulator's state; plan tracking needs a state model.
 
-    python3 scripts/probe_actions.py --server 127.0.0.1:50051 [--episodes 4] [--json OUT]
+    python3 scripts/probe_actions.py --server 127.0.0.1:50051 [--episodes 4] [--json OUT] [--data DIR]
+
+With ``--data`` it also prints the dataset's mean |xyz action| and their ratio: the xyz
+``inverse_dynamics.gain`` that gives the model's actions the data's size (docs/method.md, "An
+action gain for Ψ").
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import pathlib
 
 import numpy as np
 from skilldiffuser_client import PolicyClient
+from skilldiffuser_client.dataset import read_episodes, read_manifest
 from skilldiffuser_client.envs.lorel_gym import LorelSawyerEnv
 from skilldiffuser_client.envs.lorel_tasks import TASKS
 
@@ -79,14 +84,28 @@ def probe(address: str, episodes: int, seed: int) -> dict:
     }
 
 
+def data_mean_abs_action(data: pathlib.Path, episodes: int = 3000) -> float:
+    """Mean |xyz action| over a dataset's first ``episodes`` episodes."""
+    means = []
+    for i, ep in enumerate(read_episodes(data, read_manifest(data))):
+        if i >= episodes:
+            break
+        means.append(float(np.abs(ep.tensors["actions"][:, HAND]).mean()))
+    return float(np.mean(means))
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--server", default="127.0.0.1:50051")
     p.add_argument("--episodes", type=int, default=4, help="episodes per task (default 4)")
     p.add_argument("--seed", type=int, default=1000, help="first start's seed (default 1000)")
     p.add_argument("--json", type=pathlib.Path)
+    p.add_argument("--data", type=pathlib.Path, help="a dataset to compare the action size with")
     args = p.parse_args()
     r = probe(args.server, args.episodes, args.seed)
+    if args.data:
+        r["data_mean_abs_action"] = data_mean_abs_action(args.data)
+        r["gain_to_data_size"] = r["data_mean_abs_action"] / r["mean_abs_action"]
     print(f"{r['successes']}/{r['episodes']} successes")
     print(f"mean |action xyz| {r['mean_abs_action']:.3f}; by steps since replan (random: 0.5):",
           " ".join(f"{k}: {v:.3f}" for k, v in r["mean_abs_action_by_steps_since_replan"].items()))
@@ -95,6 +114,9 @@ def main() -> None:
     print("k steps after a replan, |observed − planned hand| / |planned hand − start| (m):",
           " ".join(f"{k}: {v['hand_error_m']:.3f}/{v['planned_motion_m']:.3f}"
                    for k, v in r["tracking_by_steps_since_replan"].items()))
+    if args.data:
+        print(f"data mean |action xyz| {r['data_mean_abs_action']:.3f}: "
+              f"xyz gain to the data's size {r['gain_to_data_size']:.2f}")
     if args.json:
         args.json.write_text(json.dumps(r, indent=1) + "\n")
 
