@@ -111,7 +111,6 @@ impl ModelConfig {
             self.horizon - 1,
             self.replan_every
         );
-        ensure!(self.action_dim > 0, "model.action_dim must be positive");
         ensure!(
             self.unet.observation_history < self.skill_predictor.context,
             "model.unet.observation_history must be below model.skill_predictor.context = {} \
@@ -126,29 +125,7 @@ impl ModelConfig {
             self.skill_predictor.context,
             self.inverse_dynamics.history
         );
-        ensure!(
-            self.action_low.len() == self.action_dim && self.action_high.len() == self.action_dim,
-            "model.action_low/action_high must have action_dim = {} values",
-            self.action_dim
-        );
-        let gain = &self.inverse_dynamics.gain;
-        ensure!(
-            gain.is_empty() || gain.len() == self.action_dim,
-            "model.inverse_dynamics.gain must be empty or have action_dim = {} values, got {}",
-            self.action_dim,
-            gain.len()
-        );
-        ensure!(
-            gain.iter().all(|g| g.is_finite() && *g > 0.0),
-            "model.inverse_dynamics.gain must be positive and finite, got {gain:?}"
-        );
-        ensure!(
-            self.action_low
-                .iter()
-                .zip(&self.action_high)
-                .all(|(l, h)| l < h),
-            "model.action_low must be below model.action_high"
-        );
+        self.validate_actions()?;
         ensure!(
             self.observation.latent_dim() > 0,
             "model.observation has no dimensions"
@@ -176,6 +153,36 @@ impl ModelConfig {
         self.unet
             .validate(self.horizon)
             .map_err(|e| anyhow::anyhow!("model.{e}"))?;
+        Ok(())
+    }
+
+    /// The action settings: size, bounds and the inference-time gain.
+    fn validate_actions(&self) -> anyhow::Result<()> {
+        use anyhow::ensure;
+        ensure!(self.action_dim > 0, "model.action_dim must be positive");
+        ensure!(
+            self.action_low.len() == self.action_dim && self.action_high.len() == self.action_dim,
+            "model.action_low/action_high must have action_dim = {} values",
+            self.action_dim
+        );
+        let gain = &self.inverse_dynamics.gain;
+        ensure!(
+            gain.is_empty() || gain.len() == self.action_dim,
+            "model.inverse_dynamics.gain must be empty or have action_dim = {} values, got {}",
+            self.action_dim,
+            gain.len()
+        );
+        ensure!(
+            gain.iter().all(|g| g.is_finite() && *g > 0.0),
+            "model.inverse_dynamics.gain must be positive and finite, got {gain:?}"
+        );
+        ensure!(
+            self.action_low
+                .iter()
+                .zip(&self.action_high)
+                .all(|(l, h)| l < h),
+            "model.action_low must be below model.action_high"
+        );
         Ok(())
     }
 }
