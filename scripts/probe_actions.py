@@ -53,14 +53,14 @@ def probe(address: str, episodes: int, seed: int) -> dict:
                 k, plan = 0, None
                 for _ in range(STEPS):
                     r = ep.plan(obs)
-                    if r.replanned and not image:
-                        k, plan = 0, r.planned_latents[:, HAND]
-                        planned.append(np.abs(np.diff(plan, axis=0)).mean(axis=1))
-                    elif plan is not None and k < len(plan):
-                        tracking.setdefault(k, []).append(  # the state's hand is obs[HAND]
-                            (float(np.linalg.norm(obs[HAND] - plan[k])), float(np.linalg.norm(plan[k] - plan[0]))))
                     if r.replanned:
                         k = 0
+                        if not image:  # a state model's latents hold the hand; an image model's do not
+                            plan = r.planned_latents[:, HAND]
+                            planned.append(np.abs(np.diff(plan, axis=0)).mean(axis=1))
+                    elif plan is not None and k < len(plan):
+                        tracking.setdefault(k, []).append(
+                            (float(np.linalg.norm(obs[HAND] - plan[k])), float(np.linalg.norm(plan[k] - plan[0]))))
                     by_k.setdefault(k, []).append(float(np.abs(r.action[HAND]).mean()))
                     obs, _, done, _, step_info = env.step(r.action)
                     hand_steps.append(float(np.linalg.norm(step_info["state"][HAND] - hand)))

@@ -24,8 +24,9 @@ pub struct InverseDynamicsConfig {
     pub layers: usize,
     /// Past observed displacements Ψ also reads (0: only s_t and the planned next latent).
     pub history: usize,
-    /// An inference setting: Ψ's normalised action is multiplied by this, per dimension (about
-    /// the middle of the action range), before it is un-normalised and clipped; empty = 1. Why:
+    /// An inference setting: the normalised action (Ψ's; flat BC's for that baseline) is
+    /// multiplied by this, per dimension (about the middle of the action range), before it is
+    /// un-normalised and clipped; empty = 1. Why:
     /// where a transition does not determine its action (LOReL-style images: the hand lags the
     /// invisible mocap target), a regressor trained with MSE predicts a shrunk action — the right
     /// direction at a fraction of the size (docs/images.md measures it).
