@@ -1,10 +1,12 @@
 //! Compiles the gRPC API with protox (pure Rust: no system protoc) and records the code revision.
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let proto_dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../proto");
+    // Read at run time, not compile time: a build script compiled in another checkout that shares
+    // the target directory must not look for the proto there.
+    let proto_dir = format!("{}/../proto", std::env::var("CARGO_MANIFEST_DIR")?);
     let proto = format!("{proto_dir}/skilldiffuser/v1/policy.proto");
     println!("cargo:rerun-if-changed={proto}");
-    let fds = protox::compile([&proto], [proto_dir])?;
+    let fds = protox::compile([&proto], [&proto_dir])?;
     let out = std::path::PathBuf::from(std::env::var("OUT_DIR")?);
     std::fs::write(
         out.join("skilldiffuser_descriptor.bin"),

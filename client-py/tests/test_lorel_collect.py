@@ -10,7 +10,12 @@ import numpy as np
 from safetensors.numpy import load_file
 
 from skilldiffuser_client import cli
-from skilldiffuser_client.collect_lorel import LorelCollectConfig, collect_lorel, label_statistics
+from skilldiffuser_client.collect_lorel import (
+    LorelCollectConfig,
+    collect_lorel,
+    directed_motions,
+    label_statistics,
+)
 from skilldiffuser_client.envs.lorel import STATE_DIM
 from skilldiffuser_client.envs.lorel_phrasings import EVALUATION_ONLY_WORDS, PHRASINGS
 from skilldiffuser_client.envs.lorel_tasks import BY_PHRASE, motions_between
@@ -103,3 +108,16 @@ def test_the_phrasing_grammar_never_uses_an_evaluation_only_word():
         for p in phrasings:
             assert not set(re.findall(r"[a-z]+", p)) & EVALUATION_ONLY_WORDS, p
             assert p == m.phrase or p not in evaluation, p
+
+
+def test_pairs_direct_two_objects_over_forty_steps(tmp_path):
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        first, second = directed_motions(rng, pair=True)
+        assert first.obj != second.obj
+    assert len(directed_motions(rng, pair=False)) == 1
+    cfg = LorelCollectConfig(out=tmp_path / "p", episodes=40, workers=1, bias=1.0, pairs=1.0)
+    paired = collect_lorel(cfg)
+    _, eps = _load(tmp_path / "p")
+    assert {e["length"] for e, _ in eps} == {40}
+    assert sum(len(task.split(" and ")) >= 2 for task, _ in paired.labels) > len(paired.labels) / 3

@@ -34,6 +34,9 @@ def collect_main(argv: list[str] | None = None) -> int:
     lo.add_argument("--workers", type=int, default=2)
     lo.add_argument("--bias", type=float, default=0.0,
                     help="share of episodes of object-directed play (noisy experts of random motions)")
+    lo.add_argument("--pairs", type=float, default=0.0,
+                    help="share of the directed episodes that direct two motions of different objects "
+                         "in turn (40 steps)")
     lo.add_argument("--phrasings", choices=["seen", "varied"], default="seen",
                     help="label words: the seen phrasing only, or drawn from a grammar that shares "
                          "no word with the evaluation's unseen phrasings")
@@ -62,7 +65,7 @@ def _collect_lorel(a: argparse.Namespace) -> int:
 
     cfg = LorelCollectConfig(out=a.out, episodes=a.episodes, seed=a.seed, observation=a.observation,
                              size=a.size, workers=a.workers, bias=a.bias,
-                             phrasings=a.phrasings)
+                             pairs=a.pairs, phrasings=a.phrasings)
     print(label_statistics(collect_lorel(cfg)))
     print(f"wrote {a.out / 'manifest.json'}")
     return 0

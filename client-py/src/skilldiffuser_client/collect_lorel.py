@@ -39,7 +39,7 @@ from .dataset import DatasetWriter, Recorded
 from .envs.lorel import MAX_STEPS, STATE_DIM, LorelEnv
 from .envs.lorel_expert import Expert
 from .envs.lorel_phrasings import varied_phrase
-from .envs.lorel_tasks import MOTIONS, label, motions_between
+from .envs.lorel_tasks import MOTIONS, Motion, label, motions_between
 from .progress import Progress
 
 BIAS_NOISE = 0.2
@@ -64,22 +64,34 @@ class LorelCollectConfig:
     size: int = 64
     workers: int = 2
     bias: float = 0.0
+    pairs: float = 0.0  # share of the directed episodes that direct two motions in turn
     phrasings: str = "seen"  # or "varied"
 
 
-def play_episode(env: LorelEnv, rng: np.random.Generator, biased: bool
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One 20-step play episode: (observations (20, …), actions (20, 4), states (21, 15)).
+def directed_motions(rng: np.random.Generator, pair: bool) -> tuple[Motion, ...]:
+    """The motion(s) a directed episode plays, drawn with :data:`BIAS_WEIGHTS`; a pair's second
+    motion moves another object."""
+    first = MOTIONS[int(rng.choice(len(MOTIONS), p=_BIAS_P))]
+    if not pair:
+        return (first,)
+    p = np.where([m.obj != first.obj for m in MOTIONS], _BIAS_P, 0.0)
+    return first, MOTIONS[int(rng.choice(len(MOTIONS), p=p / p.sum()))]
 
-    Biased: the waypoint expert of a random motion (drawn with :data:`BIAS_WEIGHTS`), with uniform
-    noise of ±BIAS_NOISE on every action.
+
+def play_episode(env: LorelEnv, rng: np.random.Generator, biased: bool, pair: bool = False
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One play episode of MAX_STEPS steps per directed motion (at least one):
+    (observations (T, …), actions (T, 4), states (T + 1, 15)).
+
+    Biased: the waypoint expert of a random motion (or, with ``pair``, two in turn:
+    :func:`directed_motions`), with uniform noise of ±BIAS_NOISE on every action; else uniform
+    random actions.
     """
     obs, state = env.reset(rng)
-    expert = None
-    if biased:
-        expert = Expert((MOTIONS[int(rng.choice(len(MOTIONS), p=_BIAS_P))],))
+    directed = directed_motions(rng, pair) if biased else ()
+    expert = Expert(directed) if directed else None
     observations, actions, states = [], [], [state]
-    for _ in range(MAX_STEPS):
+    for _ in range(MAX_STEPS * max(len(directed), 1)):
         if expert is None:
             a = np.clip(rng.uniform(-1.0, 1.0, 4), -1.0, 1.0).astype(np.float32)
         else:
@@ -102,7 +114,9 @@ def _collect_chunk(args: tuple[LorelCollectConfig, int, int]) -> list[tuple[Reco
         for i in range(first, first + n):
             rng = np.random.default_rng([cfg.seed, i])
             biased = bool(rng.uniform() < cfg.bias)
-            obs, act, states = play_episode(env, rng, biased)
+            # No draw when pairs is 0: datasets without pairs stay as they were.
+            pair = biased and cfg.pairs > 0 and bool(rng.uniform() < cfg.pairs)
+            obs, act, states = play_episode(env, rng, biased, pair)
             motions = motions_between(states[0], states[-1])
             instruction = label(motions, rng, PHRASINGS[cfg.phrasings])
             rec = None
@@ -140,8 +154,8 @@ def label_statistics(c: Collected) -> str:
 
 def collect_lorel(cfg: LorelCollectConfig) -> Collected:
     """Collects the dataset into ``cfg.out``; returns the kept episodes' labels."""
-    if cfg.episodes < 1 or not 0.0 <= cfg.bias <= 1.0:
-        raise ValueError("need episodes >= 1 and 0 <= bias <= 1")
+    if cfg.episodes < 1 or not 0.0 <= cfg.bias <= 1.0 or not 0.0 <= cfg.pairs <= 1.0:
+        raise ValueError("need episodes >= 1, 0 <= bias <= 1 and 0 <= pairs <= 1")
     if cfg.phrasings not in PHRASINGS:
         raise ValueError(f"phrasings must be one of {sorted(PHRASINGS)}, got {cfg.phrasings!r}")
     shape = (STATE_DIM,) if cfg.observation == "state" else (cfg.size, cfg.size, 3)
