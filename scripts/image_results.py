@@ -50,8 +50,11 @@ RUNS = {"images": [
     ("lorel", "lorel-state", "SkillDiffuser (language skip, dead-code restarts, guidance 2.0, grounding, temperature 0)"),
     ("lorel", "lorel-state-temperature-0.5", "SkillDiffuser at the paper's noise temperature 0.5"),
     ("lorel", "lorel-state-no-grounding", "SkillDiffuser without instruction grounding"),
-    ("lorel", "lorel-state-lang-diffuser", "Lang Diffuser"),
+    ("lorel", "lorel-state-lang-diffuser", "Lang Diffuser (guidance 2.0, grounding, temperature 0)"),
+    ("lorel", "lorel-state-lang-diffuser-temperature-0.5", "Lang Diffuser (guidance 1.2, grounding, temperature 0.5)"),
     ("lorel", "lorel-state-flat-bc", "flat BC"),
+    # Paired directed play (docs/compositions.md): the Lang Diffuser on data/lorel-pairs-20k.
+    ("lorel", "lorel-pairs-lang-diffuser", "Lang Diffuser on paired play (data/lorel-pairs-20k)"),
     # The same play episodes without the hand target in the state (docs/lorel.md), shipped before it.
     ("lorel", "lorel-state-12d", "SkillDiffuser, 12-d state (no hand target)"),
     ("lorel", "lorel-state-cosine", "SkillDiffuser, 12-d state, cosine LR decay (not shipped)"),
