@@ -6,8 +6,8 @@ the state after the last action is not an observation, as in LOReL). The label i
 :mod:`.envs.lorel_tasks` that holds from the first state to the state after the last action —
 "open drawer", "move black mug up", … — joined with " and " in random order; episodes in which
 nothing moved are dropped and counted. Every kept episode is ``success: true``; its ``task`` is the
-same motions in canonical order, and ``<key>.states`` holds the 21 states (20 + the final one; 41 for a pair, below), so
-episodes can be relabelled later.
+same motions in canonical order, and ``<key>.states`` holds the 21 states (20 + the final one; 41
+for a pair, below), so episodes can be relabelled later.
 
 The phrasings are the seen phrasing of each evaluation task and, for motions no task evaluates,
 the same words ("move white mug left"); with ``phrasings="varied"`` each motion's words are drawn
