@@ -84,6 +84,13 @@ def main() -> None:
             fs = "-" if s["first_step"][p] is None else f"{s['first_step'][p]:.1f}"
             print(f"    {name:24s} held in {s['ever'][p]}/{s['episodes']} (first at step {fs}), undone in {s['undone'][p]}")
         print(f"    codes before the first part held {s['codes_before']}, after {s['codes_after']}")
+    multi = [s for s in out.values() if len(s["parts"]) > 1]
+    switched = sum(1 for s in multi if set(s["codes_after"]) - set(s["codes_before"]))
+    held = sum(sum(s["ever"]) for s in multi)
+    parts = sum(len(s["parts"]) * s["episodes"] for s in multi)
+    print(f"all: {sum(s['success'] for s in out.values())}/{sum(s['episodes'] for s in out.values())} successes; "
+          f"a new code after the first part held in {switched} of {len(multi)} multi-part compositions; "
+          f"{held} of {parts} of their parts held at some step")
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))
 
