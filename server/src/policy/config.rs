@@ -32,6 +32,24 @@ impl Default for LanguageConfig {
     }
 }
 
+/// SkillDiffuser with the instruction in the low level too (`model.low_level_language`): the
+/// U-Net's condition is the skill code plus the language MLP's output (pooled instruction ⊕
+/// current latent), so the code refines the Lang Diffuser's condition instead of replacing it.
+/// A departure from the paper (docs/compositions.md).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LowLevelLanguageConfig {
+    /// Share of training samples whose language term is zeroed, so that the code alone must
+    /// carry the plan for them (without it the U-Net could ignore the code).
+    pub dropout: f64,
+}
+
+impl Default for LowLevelLanguageConfig {
+    fn default() -> Self {
+        Self { dropout: 0.5 }
+    }
+}
+
 /// Every setting of a SkillDiffuser model.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -65,6 +83,9 @@ pub struct ModelConfig {
     pub diffusion: DiffusionConfig,
     /// Inverse dynamics.
     pub inverse_dynamics: InverseDynamicsConfig,
+    /// SkillDiffuser only: the instruction in the U-Net's condition as well (off: the paper).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub low_level_language: Option<LowLevelLanguageConfig>,
 }
 
 impl Default for ModelConfig {
@@ -84,6 +105,7 @@ impl Default for ModelConfig {
             unet: UNetConfig::default(),
             diffusion: DiffusionConfig::default(),
             inverse_dynamics: InverseDynamicsConfig::default(),
+            low_level_language: None,
         }
     }
 }
@@ -150,6 +172,18 @@ impl ModelConfig {
             (0.0..1.0).contains(&self.diffusion.condition_dropout),
             "model.diffusion.condition_dropout must be in [0, 1)"
         );
+        if let Some(l) = &self.low_level_language {
+            ensure!(
+                self.planner == PlannerKind::SkillDiffuser,
+                "model.low_level_language is for the skill_diffuser planner, not {}",
+                self.planner.name()
+            );
+            ensure!(
+                (0.0..1.0).contains(&l.dropout),
+                "model.low_level_language.dropout must be in [0, 1), got {}",
+                l.dropout
+            );
+        }
         self.unet
             .validate(self.horizon)
             .map_err(|e| anyhow::anyhow!("model.{e}"))?;

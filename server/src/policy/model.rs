@@ -11,10 +11,10 @@ use super::language_mlp::{LanguageMlp, PlannerKind};
 use super::normalizer::LimitsNormalizer;
 use super::packed::WeightPrecision;
 use super::schedule::Schedule;
-use super::skill_predictor::SkillPredictor;
+use super::skill_predictor::{SkillInputs, SkillPredictor};
 use super::unet1d::TemporalUnet;
 use super::vq::VectorQuantizer;
-use candle_core::Result;
+use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
 /// Checkpoint name prefixes, written once: the model builds under them, the trainer groups
@@ -91,9 +91,32 @@ pub enum Condition {
         predictor: SkillPredictor,
         /// Continuous skill → discrete code.
         vq: VectorQuantizer,
+        /// The language term added to the code (`model.low_level_language`), if any.
+        language: Option<LanguageMlp>,
     },
     /// Lang Diffuser: an MLP of language + the current latent.
     Language(LanguageMlp),
+}
+
+impl Condition {
+    /// The U-Net's condition `(B, S)` from the quantised codes `(B, S)`: the codes alone, or
+    /// with the language term added; `keep (B, 1)` zeroes the term of dropped training rows.
+    pub fn skill_condition(
+        language: Option<&LanguageMlp>,
+        quantized: Tensor,
+        inputs: &SkillInputs,
+        keep: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        let Some(mlp) = language else {
+            return Ok(quantized);
+        };
+        let term = mlp.forward(inputs)?;
+        let term = match keep {
+            Some(keep) => term.broadcast_mul(keep)?,
+            None => term,
+        };
+        quantized + term
+    }
 }
 
 /// The low level: a conditioned diffusion planner, or none at all.
@@ -177,6 +200,10 @@ impl SkillDiffuser {
             PlannerKind::SkillDiffuser => planner(Condition::Skills {
                 predictor: skill_predictor(cfg, &vb)?,
                 vq: VectorQuantizer::new(s, &cfg.vq, vb.pp(names::VQ))?,
+                language: match cfg.low_level_language {
+                    Some(_) => Some(language_mlp(s)?),
+                    None => None,
+                },
             })?,
             PlannerKind::LangDiffuser => planner(Condition::Language(language_mlp(s)?))?,
             PlannerKind::FlatBc => Policy::Flat(language_mlp(cfg.action_dim)?),

@@ -8,6 +8,7 @@ use super::batches::{Batch, LatentData};
 use super::config::TrainConfig;
 use super::parallel::{merge_grads, shard_ranges};
 use crate::policy::diffusion;
+use crate::policy::layers::keep_mask;
 use crate::policy::model::{Condition, Policy, SkillDiffuser, names};
 use crate::policy::params::ParamStore;
 use crate::policy::rng::Rng;
@@ -77,14 +78,24 @@ fn shard_step(
     };
     // 1. the condition (skills → codes, straight-through, L_VQ; or the language MLP) → λ·L_diff
     let (cond, commitment, codes) = match condition {
-        Condition::Skills { predictor, vq } => {
+        Condition::Skills {
+            predictor,
+            vq,
+            language,
+        } => {
             let z = predictor.forward(&batch.skill, Some(rng))?;
             let q = vq.forward(&z, true, rng)?;
-            (
+            let keep = match &model.cfg.low_level_language {
+                Some(l) => Some(keep_mask(z.dim(0)?, l.dropout, rng, z.device())?),
+                None => None,
+            };
+            let cond = Condition::skill_condition(
+                language.as_ref(),
                 q.quantized,
-                Some(q.commitment_loss),
-                Some((q.codes_in, q.indices)),
-            )
+                &batch.skill,
+                keep.as_ref(),
+            )?;
+            (cond, Some(q.commitment_loss), Some((q.codes_in, q.indices)))
         }
         Condition::Language(mlp) => (mlp.forward(&batch.skill)?, None, None),
     };

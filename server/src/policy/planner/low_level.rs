@@ -58,11 +58,16 @@ impl LowLevel<'_> {
     /// The diffusion condition `(n, S)` and the skill code of each of `n` replanning episodes.
     fn condition(&self, si: &SkillInputs, n: usize) -> Result<(Tensor, Vec<u32>)> {
         Ok(match self.condition {
-            Condition::Skills { predictor, vq } => {
+            Condition::Skills {
+                predictor,
+                vq,
+                language,
+            } => {
                 let z = predictor.forward(si, None)?;
                 let mut scratch = Rng::new(0); // unused: no k-means or dropout outside training
                 let q = vq.forward(&z, false, &mut scratch)?;
-                (q.quantized, q.indices)
+                let cond = Condition::skill_condition(language.as_ref(), q.quantized, si, None)?;
+                (cond, q.indices)
             }
             Condition::Language(mlp) => (mlp.forward(si)?, vec![0; n]),
         })

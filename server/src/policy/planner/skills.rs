@@ -29,7 +29,7 @@ pub fn predict_skills(
     instructions: &[&InstructionEmbedding],
 ) -> Result<Option<SkillPrediction>> {
     let Policy::Planner {
-        condition: Condition::Skills { predictor, vq },
+        condition: Condition::Skills { predictor, vq, .. },
         ..
     } = &model.policy
     else {
