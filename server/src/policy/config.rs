@@ -35,19 +35,14 @@ impl Default for LanguageConfig {
 /// SkillDiffuser with the instruction in the low level too (`model.low_level_language`): the
 /// U-Net's condition is the skill code plus the language MLP's output (pooled instruction ⊕
 /// current latent), so the code refines the Lang Diffuser's condition instead of replacing it.
-/// A departure from the paper (docs/compositions.md).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// A departure from the paper (docs/low-level-condition.md).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LowLevelLanguageConfig {
     /// Share of training samples whose language term is zeroed, so that the code alone must
-    /// carry the plan for them (without it the U-Net could ignore the code).
+    /// carry their plans. 0 by default: at 0.5 the plans under a code stopped following the
+    /// state (docs/low-level-condition.md).
     pub dropout: f64,
-}
-
-impl Default for LowLevelLanguageConfig {
-    fn default() -> Self {
-        Self { dropout: 0.5 }
-    }
 }
 
 /// Every setting of a SkillDiffuser model.
