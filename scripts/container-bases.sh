@@ -21,12 +21,15 @@ PYTHON_IMAGE="docker.io/library/python:3.11-slim-bookworm"
 install_podman() {
   # netavark + aardvark-dns, not the CNI plugins apt picks first for podman's network stack:
   # without a DNS plugin the CNI bridge does not resolve container names (`--network-alias`).
-  # catatonit (a Recommends) builds the pause image `podman kube play` needs.
+  # catatonit (a Recommends) builds the pause image `podman kube play` needs; iptables (another)
+  # is netavark's firewall driver: without it a bridge network fails ("netavark: No such file or
+  # directory") on a machine that does not ship it.
   if ! command -v podman >/dev/null || ! command -v runc >/dev/null || ! command -v debootstrap >/dev/null \
-      || [[ ! -x /usr/lib/podman/aardvark-dns ]] || ! command -v catatonit >/dev/null; then
+      || [[ ! -x /usr/lib/podman/aardvark-dns ]] || ! command -v catatonit >/dev/null \
+      || ! command -v iptables >/dev/null; then
     apt-get update -qq
     DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
-      podman runc debootstrap fuse-overlayfs uidmap netavark aardvark-dns catatonit >/dev/null
+      podman runc debootstrap fuse-overlayfs uidmap netavark aardvark-dns catatonit iptables >/dev/null
   fi
   # crun (podman's default) fails on this host's cgroup-v1 mounts; podman's default ulimits
   # exceed what the sandbox may set (setrlimit: Operation not permitted).
