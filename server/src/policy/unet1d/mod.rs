@@ -35,11 +35,6 @@ pub struct UNetConfig {
     /// only; `embedding` only). The latent carries positions, not velocities; where the body lags
     /// its command, where it goes next depends on how it has been moving.
     pub observation_history: usize,
-    /// Λ reads the observation input next to the skill, `Λ(z ⊕ s)`, so skill and state interact
-    /// before the network (as in the Lang Diffuser's condition MLP of language ⊕ state), not
-    /// only as separate additive embeddings. Off: the paper's Λ(z).
-    #[serde(skip_serializing_if = "std::ops::Not::not")]
-    pub condition_reads_observation: bool,
 }
 
 /// How the U-Net sees the current latent. Plans are displacements from it (index 0 is always
@@ -66,7 +61,6 @@ impl Default for UNetConfig {
             groups: 8,
             observation: ObservationInput::default(),
             observation_history: 0,
-            condition_reads_observation: false,
         }
     }
 }
@@ -226,8 +220,6 @@ struct UpLevel {
 pub struct TemporalUnet {
     time_mlp: Mlp2,
     cond_mlp: Mlp2,
-    /// Λ reads `z ⊕ obs` (`UNetConfig::condition_reads_observation`).
-    condition_reads_observation: bool,
     /// The current latent's embedding (`ObservationInput::Embedding` only).
     obs_mlp: Option<Mlp2>,
     observation: ObservationInput,
@@ -263,10 +255,6 @@ impl TemporalUnet {
             ),
             ObservationInput::Channels => (None, 2 * dim, 2 * transition_dim),
         };
-        let cond_in = match cfg.condition_reads_observation {
-            true => cond_dim + (1 + cfg.observation_history) * transition_dim,
-            false => cond_dim,
-        };
         let mut chans = vec![in_dim];
         chans.extend(cfg.dim_mults.iter().map(|m| dim * m));
         let pairs: Vec<(usize, usize)> = chans.windows(2).map(|w| (w[0], w[1])).collect();
@@ -297,8 +285,7 @@ impl TemporalUnet {
         }
         Ok(Self {
             time_mlp: Mlp2::new(dim, dim * 4, dim, vb.pp("time_mlp"))?,
-            cond_mlp: Mlp2::new(cond_in, dim * 4, dim, vb.pp("cond_mlp"))?,
-            condition_reads_observation: cfg.condition_reads_observation,
+            cond_mlp: Mlp2::new(cond_dim, dim * 4, dim, vb.pp("cond_mlp"))?,
             downs,
             mid1: ResidualBlock::new(mid, mid, emb_dim, cfg, vb.pp("mid1"))?,
             mid2: ResidualBlock::new(mid, mid, emb_dim, cfg, vb.pp("mid2"))?,
@@ -330,11 +317,7 @@ impl TemporalUnet {
     ) -> Result<Tensor> {
         // 1. embeddings: time ⊕ masked Λ(z) (⊕ the latent's embedding)
         let t_emb = self.time_mlp.forward(&sinusoidal_embedding(t, self.dim)?)?;
-        let c_in = match self.condition_reads_observation {
-            true => Tensor::cat(&[cond, obs], D::Minus1)?,
-            false => cond.clone(),
-        };
-        let c_emb = self.cond_mlp.forward(&c_in)?.broadcast_mul(cond_mask)?;
+        let c_emb = self.cond_mlp.forward(cond)?.broadcast_mul(cond_mask)?;
         let mut parts = vec![t_emb, c_emb];
         if let Some(mlp) = &self.obs_mlp {
             parts.push(mlp.forward(obs)?);
@@ -399,7 +382,6 @@ impl TemporalUnet {
         Ok(Self {
             time_mlp: self.time_mlp.clone(),
             cond_mlp: self.cond_mlp.clone(),
-            condition_reads_observation: self.condition_reads_observation,
             obs_mlp: self.obs_mlp.clone(),
             observation: self.observation,
             downs: self.downs.iter().map(down).collect::<Result<_>>()?,

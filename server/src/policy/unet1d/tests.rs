@@ -30,19 +30,17 @@ fn the_frozen_network_computes_the_same_function() -> Result<()> {
         ObservationInput::Embedding,
         ObservationInput::Channels,
     ] {
-        frozen_matches(observation, false)?;
+        frozen_matches(observation)?;
     }
-    // Λ reading the observation next to the skill
-    frozen_matches(ObservationInput::Embedding, true)
+    Ok(())
 }
 
-fn frozen_matches(observation: ObservationInput, condition_reads_observation: bool) -> Result<()> {
+fn frozen_matches(observation: ObservationInput) -> Result<()> {
     let store = ParamStore::new(3);
     let cfg = UNetConfig {
         dim: 32,
         dim_mults: vec![1, 2, 4],
         observation,
-        condition_reads_observation,
         ..Default::default()
     };
     let unet = TemporalUnet::new(39, 16, &cfg, store.var_builder())?;
