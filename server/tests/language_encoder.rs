@@ -60,8 +60,8 @@ fn matches_the_numpy_reference() {
 }
 
 /// Grounding with the real encoder: unseen LOReL phrasings snap to their own task's training
-/// phrasing (the direction word decides, not the verb), compositions to compositions, and
-/// training instructions stay themselves.
+/// phrasing (the direction word decides, not the verb), compositions part by part (a comma and
+/// "then" separate parts too), and training instructions stay themselves.
 #[test]
 fn grounding_snaps_unseen_phrasings_to_their_task() {
     use skilldiffuser::policy::grounding::Grounding;
@@ -73,17 +73,23 @@ fn grounding_snaps_unseen_phrasings_to_their_task() {
         "close drawer",
         "close drawer and turn faucet left",
         "open drawer and turn faucet right",
+        "open drawer and turn faucet left",
+        "close drawer and turn faucet right",
     ]
     .map(String::from)
     .to_vec();
-    let g = Grounding::new(&enc, &training).unwrap();
-    let ground = |text: &str| g.ground(text, &enc.embed(text).unwrap().pooled).to_owned();
+    let g = Grounding::new(&training, enc.pooled_many(&training).unwrap());
+    let ground = |text: &str| g.ground(text, |t| Ok(enc.embed(t)?.pooled)).unwrap();
     assert_eq!(ground("rotate faucet right"), "turn faucet right");
     assert_eq!(ground("rotate the faucet left"), "turn faucet left");
     assert_eq!(ground("shut the drawer"), "close drawer");
     assert_eq!(
         ground("shut drawer and rotate faucet left"),
         "close drawer and turn faucet left"
+    );
+    assert_eq!(
+        ground("slide the drawer closed, then rotate the faucet right"),
+        "close drawer and turn faucet right"
     );
     assert_eq!(ground("open drawer"), "open drawer");
 }

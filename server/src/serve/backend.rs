@@ -181,7 +181,14 @@ impl Instructions {
         let Some(grounding) = &self.grounding else {
             return Ok(emb);
         };
-        let target = grounding.ground(text, &emb.pooled);
+        // Parts of a composition are encoded through the cache like any instruction.
+        let target = grounding.ground(text, |t| {
+            Ok(if t == text {
+                emb.pooled.clone()
+            } else {
+                self.encoder.encode(t)?.pooled.clone()
+            })
+        })?;
         if target == text {
             return Ok(emb);
         }
@@ -190,7 +197,7 @@ impl Instructions {
             grounded = target,
             "instruction grounded"
         );
-        Ok(self.encoder.encode(target)?)
+        Ok(self.encoder.encode(&target)?)
     }
 }
 
@@ -259,7 +266,8 @@ fn load(cfg: &BackendConfig) -> anyhow::Result<(LoadedModel, Instructions, Model
         weights: cfg.weights,
     };
     let grounding = if loaded.model.cfg.language.ground_to_training {
-        Some(Grounding::new(&encoder, &loaded.provenance.instructions)?)
+        let training = &loaded.provenance.instructions;
+        Some(Grounding::new(training, encoder.pooled_many(training)?))
     } else {
         None
     };
