@@ -47,7 +47,7 @@ RUNS = {"images": [
     ("mt10", "mt10-state-flat-bc", "flat BC"),
     ("mt10", "mt10-ref-random", "random policy"),
     ("mt10", "mt10-ref-expert", "scripted experts"),
-    ("lorel", "lorel-state", "SkillDiffuser, instruction in the low level, context 40, paired play (shipped)"),
+    ("lorel", "lorel-state", "SkillDiffuser, instruction in the low level, context 40, paired play, guidance 3.0 (shipped)"),
     ("lorel", "lorel-low-level-dropout-0.5", "SkillDiffuser, instruction in the low level at dropout 0.5, context 40, paired play"),
     ("lorel", "lorel-state-context-8", "SkillDiffuser, skill-only condition, context 8 (language skip, dead-code restarts, guidance 2.0, grounding, temperature 0; shipped before)"),
     ("lorel", "lorel-state-temperature-0.5", "SkillDiffuser (skill-only, shipped before) at the paper's noise temperature 0.5"),
@@ -57,6 +57,7 @@ RUNS = {"images": [
     ("lorel", "lorel-state-flat-bc", "flat BC"),
     # Paired directed play (docs/compositions.md): the Lang Diffuser on data/lorel-pairs-20k.
     ("lorel", "lorel-pairs-lang-diffuser", "Lang Diffuser on paired play (data/lorel-pairs-20k)"),
+    ("lorel", "lorel-pairs-flat-bc", "flat BC on paired play (data/lorel-pairs-20k)"),
     # The same play episodes without the hand target in the state (docs/lorel.md), shipped before it.
     ("lorel", "lorel-state-12d", "SkillDiffuser, 12-d state (no hand target)"),
     ("lorel", "lorel-state-cosine", "SkillDiffuser, 12-d state, cosine LR decay (not shipped)"),
