@@ -9,7 +9,7 @@ from skilldiffuser_client.client import PolicyInfo
 from skilldiffuser_client.eval_common import check_observation
 from skilldiffuser_client.evaluate import Mt10Episode, format_table, summarise
 from skilldiffuser_client.plots import instruction_words, skill_heatmap, skill_word_matrix, success_bar_chart
-from skilldiffuser_client.stats import wilson_interval
+from skilldiffuser_client.stats import clustered_mean_interval, wilson_interval
 from skilldiffuser_client.suite import EpisodeRecord, Outcome
 
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -28,6 +28,23 @@ def test_wilson_interval():
         assert 0.0 <= lo <= k / 20 <= hi <= 1.0
     with pytest.raises(ValueError):
         wilson_interval(3, 2)
+
+
+def test_clustered_interval_counts_starts_not_episodes():
+    # 10 starts of one task, half succeed, each start's outcome shared by its 13 phrasings: the
+    # episodes are worth 10 draws, not 130, so the interval is as wide as Wilson's for 10.
+    starts = [[i % 2 == 0] * 13 for i in range(10)]
+    lo, hi = clustered_mean_interval({"t": starts})
+    wlo, whi = wilson_interval(65, 130)
+    assert lo < wlo and hi > whi and hi - lo > 0.45
+    # The same episodes, each its own start: close to the pooled Wilson interval.
+    lo1, hi1 = clustered_mean_interval({"t": [[x] for s in starts for x in s]})
+    assert abs((hi1 - lo1) - (whi - wlo)) < 0.04
+    # The mean over tasks; every task's starts are resampled within it; deterministic per seed.
+    assert clustered_mean_interval({"a": [[True]], "b": [[False]]}) == (0.5, 0.5)
+    assert clustered_mean_interval({"t": starts}, seed=3) == clustered_mean_interval({"t": starts}, seed=3)
+    with pytest.raises(ValueError):
+        clustered_mean_interval({"t": []})
 
 
 def _typed_records() -> list[EpisodeRecord]:
@@ -60,9 +77,12 @@ def test_summarise():
     assert r["overall"]["ci"] == list(wilson_interval(1, 4))
     assert r["overall"]["per_seed"] == {"0": 0.5, "1": 0.0}
     assert r["overall"]["mean_steps"] == 10.5
+    lo, hi = r["overall"]["ci_starts"]
+    assert 0.0 <= lo <= 0.25 <= hi <= 0.5  # reach's two starts: one success, one failure
     assert r["instructions"]["push-v3"]["push the puck"]["n"] == 2
     text = format_table(r)
     assert "average" in text and "per-seed averages" in text and "reach-v3" in text
+    assert "start as the unit" in text
 
 
 def test_skill_word_matrix():

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from .stats import wilson_interval
+from .stats import clustered_mean_interval, wilson_interval
 from .suite import EpisodeRecord
 
 
@@ -38,7 +38,9 @@ def summarise(records: Sequence[EpisodeRecord], tasks: list[str], seeds: Iterabl
     """Per-task, overall and (optionally) per-instruction results from episode records.
 
     ``overall.rate`` is the mean of the per-task rates (each task weighs the same); its ``ci`` is
-    the Wilson interval of all episodes pooled (``pooled_rate``).
+    the Wilson interval of all episodes pooled (``pooled_rate``), ``ci_starts`` a bootstrap
+    interval of ``rate`` with the start (task, seed, episode index) as the unit
+    (:func:`.stats.clustered_mean_interval`): the honest one where many instructions share a start.
     """
     seeds = list(seeds)
     by_task = {t: with_seeds([r for r in records if r.task == t], seeds) for t in tasks}
@@ -50,6 +52,8 @@ def summarise(records: Sequence[EpisodeRecord], tasks: list[str], seeds: Iterabl
         per_seed={str(seed): float(np.mean([s["per_seed"][str(seed)] for s in by_task.values()]))
                   for seed in seeds} if by_task else {},
     )
+    if by_task:
+        overall["ci_starts"] = list(clustered_mean_interval(by_start(records, tasks)))
     out: dict[str, Any] = dict(tasks=by_task, overall=overall)
     if per_instruction:
         out["instructions"] = {
@@ -58,6 +62,15 @@ def summarise(records: Sequence[EpisodeRecord], tasks: list[str], seeds: Iterabl
             for t in tasks
         }
     return out
+
+
+def by_start(records: Sequence[EpisodeRecord], tasks: list[str]) -> dict[str, list[list[bool]]]:
+    """Per task, the successes of its episodes grouped by start: (seed, episode index) — every
+    suite's specs carry the index as ``episode`` (LOReL-style: the repeat)."""
+    out: dict[str, dict[tuple[int, int], list[bool]]] = {t: {} for t in tasks}
+    for r in records:
+        out[r.task].setdefault((r.seed, r.spec.episode), []).append(r.success)
+    return {t: list(starts.values()) for t, starts in out.items() if starts}
 
 
 def pct(x: float) -> str:
@@ -85,6 +98,9 @@ def format_table(results: Mapping, label: str = "task") -> str:
     o = results["overall"]
     lines.append(row("average", o, width))
     lines.append("(average: mean of the per-task rates; interval and mean steps from all episodes pooled)")
+    if "ci_starts" in o:
+        lo, hi = o["ci_starts"]
+        lines.append(f"average, 95% CI with the start as the unit (bootstrap): [{pct(lo)}, {pct(hi)}]")
     if len(o["per_seed"]) > 1:
         per_seed = ", ".join(f"seed {k}: {pct(v).strip()}" for k, v in o["per_seed"].items())
         lines.append(f"per-seed averages: {per_seed}")

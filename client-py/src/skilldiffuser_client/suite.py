@@ -81,6 +81,8 @@ class EpisodeSpec(Protocol):
     @property
     def seed(self) -> int: ...
     @property
+    def episode(self) -> int: ...  # the start's index within (task, seed); instructions share it
+    @property
     def episode_seed(self) -> int: ...  # the server-side noise seed (and the random policy's)
 
 
