@@ -8,10 +8,10 @@ episodes (the interval evaluations now print; this recomputes it for results wri
 from __future__ import annotations
 
 import argparse
-import collections
 import json
 import pathlib
 
+from skilldiffuser_client.report import by_start
 from skilldiffuser_client.stats import clustered_mean_interval, wilson_interval
 
 
@@ -20,10 +20,7 @@ def main() -> None:
     p.add_argument("results", type=pathlib.Path, nargs="+")
     for path in p.parse_args().results:
         episodes = json.loads(path.read_text())["episodes"]
-        starts: dict[str, dict[tuple[int, int], list[bool]]] = collections.defaultdict(dict)
-        for e in episodes:
-            starts[e["task"]].setdefault((e["seed"], e["episode"]), []).append(bool(e["success"]))
-        groups = {t: list(s.values()) for t, s in starts.items()}
+        groups = by_start((e["task"], e["seed"], e["episode"], bool(e["success"])) for e in episodes)
         rate = sum(sum(map(sum, c)) / sum(map(len, c)) for c in groups.values()) / len(groups)
         lo, hi = clustered_mean_interval(groups)
         wlo, whi = wilson_interval(sum(bool(e["success"]) for e in episodes), len(episodes))

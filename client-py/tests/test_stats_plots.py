@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -77,12 +79,17 @@ def test_summarise():
     assert r["overall"]["ci"] == list(wilson_interval(1, 4))
     assert r["overall"]["per_seed"] == {"0": 0.5, "1": 0.0}
     assert r["overall"]["mean_steps"] == 10.5
-    lo, hi = r["overall"]["ci_starts"]
+    assert "ci_starts" not in r["overall"]  # one episode per start: the pooled interval says it all
+    # A second instruction on every start: now starts are shared and the by-start interval is there.
+    shared = _typed_records() + [EpisodeRecord(dataclasses.replace(x.spec, instruction="reach"), x.outcome)
+                                 for x in _typed_records()]
+    lo, hi = summarise(shared, ["reach-v3", "push-v3"], (0, 1), per_instruction=False)["overall"]["ci_starts"]
     assert 0.0 <= lo <= 0.25 <= hi <= 0.5  # reach's two starts: one success, one failure
     assert r["instructions"]["push-v3"]["push the puck"]["n"] == 2
     text = format_table(r)
     assert "average" in text and "per-seed averages" in text and "reach-v3" in text
-    assert "start as the unit" in text
+    assert "start as the unit" not in text
+    assert "start as the unit" in format_table(summarise(shared, ["reach-v3", "push-v3"], (0, 1), False))
 
 
 def test_skill_word_matrix():

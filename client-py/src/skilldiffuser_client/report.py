@@ -40,7 +40,8 @@ def summarise(records: Sequence[EpisodeRecord], tasks: list[str], seeds: Iterabl
     ``overall.rate`` is the mean of the per-task rates (each task weighs the same); its ``ci`` is
     the Wilson interval of all episodes pooled (``pooled_rate``), ``ci_starts`` a bootstrap
     interval of ``rate`` with the start (task, seed, episode index) as the unit
-    (:func:`.stats.clustered_mean_interval`): the honest one where many instructions share a start.
+    (:func:`.stats.clustered_mean_interval`), present where instructions share starts: there it is
+    the honest one.
     """
     seeds = list(seeds)
     by_task = {t: with_seeds([r for r in records if r.task == t], seeds) for t in tasks}
@@ -52,8 +53,10 @@ def summarise(records: Sequence[EpisodeRecord], tasks: list[str], seeds: Iterabl
         per_seed={str(seed): float(np.mean([s["per_seed"][str(seed)] for s in by_task.values()]))
                   for seed in seeds} if by_task else {},
     )
-    if by_task:
-        overall["ci_starts"] = list(clustered_mean_interval(by_start(records, tasks)))
+    starts = by_start((r.task, r.seed, r.spec.episode, r.success) for r in records)
+    # Only where starts are shared: with one episode per start the pooled interval says it all.
+    if any(len(c) > 1 for clusters in starts.values() for c in clusters):
+        overall["ci_starts"] = list(clustered_mean_interval(starts))
     out: dict[str, Any] = dict(tasks=by_task, overall=overall)
     if per_instruction:
         out["instructions"] = {
@@ -64,13 +67,13 @@ def summarise(records: Sequence[EpisodeRecord], tasks: list[str], seeds: Iterabl
     return out
 
 
-def by_start(records: Sequence[EpisodeRecord], tasks: list[str]) -> dict[str, list[list[bool]]]:
-    """Per task, the successes of its episodes grouped by start: (seed, episode index) — every
-    suite's specs carry the index as ``episode`` (LOReL-style: the repeat)."""
-    out: dict[str, dict[tuple[int, int], list[bool]]] = {t: {} for t in tasks}
-    for r in records:
-        out[r.task].setdefault((r.seed, r.spec.episode), []).append(r.success)
-    return {t: list(starts.values()) for t, starts in out.items() if starts}
+def by_start(episodes: Iterable[tuple[str, int, int, bool]]) -> dict[str, list[list[bool]]]:
+    """Per task, the successes of its episodes grouped by start, from (task, seed, episode index,
+    success) — every suite's specs carry the index as ``episode`` (LOReL-style: the repeat)."""
+    out: dict[str, dict[tuple[int, int], list[bool]]] = {}
+    for task, seed, episode, success in episodes:
+        out.setdefault(task, {}).setdefault((seed, episode), []).append(success)
+    return {t: list(starts.values()) for t, starts in out.items()}
 
 
 def pct(x: float) -> str:
