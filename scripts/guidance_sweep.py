@@ -12,19 +12,13 @@ Writes DIR/guidance.json and DIR/guidance.png (two panels: tasks, compositions).
 from __future__ import annotations
 
 import argparse
-import collections
 import json
 import pathlib
 
-import numpy as np
-
 
 def average(path: pathlib.Path) -> float:
-    """The suite's average: the mean of the per-task success rates, in percent."""
-    per: dict[str, list[bool]] = collections.defaultdict(list)
-    for e in json.loads(path.read_text())["episodes"]:
-        per[e["task"]].append(bool(e["success"]))
-    return 100 * float(np.mean([np.mean(v) for v in per.values()]))
+    """The suite's average as the evaluation wrote it (the mean of the per-task rates), in percent."""
+    return 100 * float(json.loads(path.read_text())["overall"]["rate"])
 
 
 def main() -> None:
