@@ -18,6 +18,7 @@ use crate::policy::params::ParamStore;
 use anyhow::bail;
 use candle_core::{DType, Device, Tensor};
 use std::path::Path;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 /// Frames encoded per forward pass.
@@ -25,7 +26,8 @@ const CHUNK: usize = 64;
 /// At most this many frames (evenly spaced) enter the PCA.
 const PCA_ROWS: usize = 40_000;
 
-/// Raw latents `T × D` of each episode in `chosen`, filling `obs_encoder.*` in `store` first.
+/// Raw latents `T × D` of each episode in `chosen` (images encoded on `threads` threads),
+/// filling `obs_encoder.*` in `store` first.
 pub fn encode_episodes(
     ds: &Dataset,
     chosen: &[usize],
@@ -33,6 +35,7 @@ pub fn encode_episodes(
     store: &ParamStore,
     pretrained: &Path,
     seed: u64,
+    threads: usize,
     quiet: bool,
 ) -> anyhow::Result<Vec<Vec<f32>>> {
     let img = match &cfg.observation {
@@ -54,7 +57,7 @@ pub fn encode_episodes(
                 pretrain_cnn(ds, chosen, img, pretrain_steps, store, seed, quiet)?;
             }
             let enc = ObservationEncoder::new(&cfg.observation, vb)?;
-            encode_all(ds, chosen, cfg, quiet, |x| {
+            encode_all(ds, chosen, cfg, threads, quiet, |x| {
                 Ok(enc.encode(&ObservationBatch::Image(x))?)
             })
         }
@@ -66,7 +69,8 @@ pub fn encode_episodes(
                 blocks,
             )?;
             let net = EfficientNetLite0::new(blocks, vb.pp("backbone"))?;
-            let features = encode_all(ds, chosen, cfg, quiet, |x| Ok(net.forward_u8(&x)?))?;
+            let features =
+                encode_all(ds, chosen, cfg, threads, quiet, |x| Ok(net.forward_u8(&x)?))?;
             let (h, w, c) = efficientnet::feature_shape(img.height, img.width, blocks);
             let f = h * w * c;
             let t0 = Instant::now();
@@ -107,20 +111,89 @@ pub fn encode_episodes(
     }
 }
 
-/// Runs `encode` over every chosen episode's frames in chunks, with progress on stderr.
+/// Runs `encode` over every chosen episode's frames in chunks, the episodes split into
+/// `threads` contiguous runs encoded side by side (each frame's latent does not depend on the
+/// split), with progress on stderr.
 fn encode_all(
     ds: &Dataset,
     chosen: &[usize],
     cfg: &ModelConfig,
+    threads: usize,
     quiet: bool,
-    encode: impl Fn(Tensor) -> anyhow::Result<Tensor>,
+    encode: impl Fn(Tensor) -> anyhow::Result<Tensor> + Sync,
+) -> anyhow::Result<Vec<Vec<f32>>> {
+    let frames: usize = chosen.iter().map(|&i| ds.manifest.episodes[i].length).sum();
+    let progress = Progress {
+        t0: Instant::now(),
+        done: AtomicUsize::new(0),
+        frames,
+        quiet,
+    };
+    let per_thread = chosen.len().div_ceil(threads.max(1)).max(1);
+    let parts: Vec<anyhow::Result<Vec<Vec<f32>>>> = std::thread::scope(|s| {
+        let handles: Vec<_> = chosen
+            .chunks(per_thread)
+            .enumerate()
+            .map(|(t, part)| {
+                let (encode, progress) = (&encode, &progress);
+                s.spawn(move || encode_part(ds, part, cfg, t == 0, progress, encode))
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| bail!("an encoding thread panicked"))
+            })
+            .collect()
+    });
+    let mut out = Vec::with_capacity(chosen.len());
+    for part in parts {
+        out.extend(part?);
+    }
+    progress.report();
+    Ok(out)
+}
+
+/// Frames encoded so far, shared by the encoding threads.
+struct Progress {
+    t0: Instant,
+    done: AtomicUsize,
+    frames: usize,
+    quiet: bool,
+}
+
+impl Progress {
+    fn report(&self) {
+        if self.quiet {
+            return;
+        }
+        let (done, s) = (
+            self.done.load(Ordering::Relaxed),
+            self.t0.elapsed().as_secs_f64(),
+        );
+        eprintln!(
+            "encoded {done}/{} frames ({:.0} frames/s, {:.0} s left)",
+            self.frames,
+            done as f64 / s,
+            (self.frames - done) as f64 / (done as f64 / s)
+        );
+    }
+}
+
+/// One thread's run of episodes; the thread that `reports` prints progress every 100 episodes.
+fn encode_part(
+    ds: &Dataset,
+    part: &[usize],
+    cfg: &ModelConfig,
+    reports: bool,
+    progress: &Progress,
+    encode: &impl Fn(Tensor) -> anyhow::Result<Tensor>,
 ) -> anyhow::Result<Vec<Vec<f32>>> {
     let shape = cfg.observation.shape();
     let frame: usize = shape.iter().product();
-    let frames: usize = chosen.iter().map(|&i| ds.manifest.episodes[i].length).sum();
-    let (t0, mut done) = (Instant::now(), 0usize);
-    let mut out = Vec::with_capacity(chosen.len());
-    for (k, &i) in chosen.iter().enumerate() {
+    let mut out = Vec::with_capacity(part.len());
+    for (k, &i) in part.iter().enumerate() {
         let Observations::Image(bytes) = ds.observations(i)? else {
             bail!("episode {i} holds states, the config images");
         };
@@ -134,16 +207,11 @@ fn encode_all(
                     .flatten_all()?
                     .to_vec1::<f32>()?,
             );
-            done += n;
+            progress.done.fetch_add(n, Ordering::Relaxed);
         }
         out.push(latents);
-        if !quiet && (k % 100 == 99 || k + 1 == chosen.len()) {
-            let s = t0.elapsed().as_secs_f64();
-            eprintln!(
-                "encoded {done}/{frames} frames ({:.0} frames/s, {:.0} s left)",
-                done as f64 / s,
-                (frames - done) as f64 / (done as f64 / s)
-            );
+        if reports && k % 100 == 99 {
+            progress.report();
         }
     }
     Ok(out)

@@ -191,6 +191,7 @@ fn prepare_data(
         store,
         &pretrained,
         tcfg.seed,
+        tcfg.threads,
         job.quiet,
     )?;
     let raw: Vec<(Vec<f32>, Vec<f32>)> = latents
