@@ -6,6 +6,7 @@
 //! them) and the PCA projection fitted on these very features (`obs_encoder.projection.*`); for
 //! `lorel_cnn` the CNN is first trained on the demonstrations (`encoder_pretrain.rs`).
 
+use super::config::TrainConfig;
 use super::dataset::{Dataset, Observations};
 use super::encoder_pretrain::pretrain_cnn;
 use crate::policy::ModelConfig;
@@ -26,7 +27,7 @@ const CHUNK: usize = 64;
 /// At most this many frames (evenly spaced) enter the PCA.
 const PCA_ROWS: usize = 40_000;
 
-/// Raw latents `T × D` of each episode in `chosen` (images encoded on `threads` threads),
+/// Raw latents `T × D` of each episode in `chosen` (images encoded on `tcfg.threads` threads),
 /// filling `obs_encoder.*` in `store` first.
 pub fn encode_episodes(
     ds: &Dataset,
@@ -34,10 +35,10 @@ pub fn encode_episodes(
     cfg: &ModelConfig,
     store: &ParamStore,
     pretrained: &Path,
-    seed: u64,
-    threads: usize,
+    tcfg: &TrainConfig,
     quiet: bool,
 ) -> anyhow::Result<Vec<Vec<f32>>> {
+    let threads = tcfg.threads;
     let img = match &cfg.observation {
         ObservationConfig::State { .. } => {
             return chosen
@@ -54,7 +55,7 @@ pub fn encode_episodes(
     match img.encoder {
         ImageEncoderConfig::LorelCnn { pretrain_steps } => {
             if pretrain_steps > 0 {
-                pretrain_cnn(ds, chosen, img, pretrain_steps, store, seed, quiet)?;
+                pretrain_cnn(ds, chosen, img, pretrain_steps, store, tcfg.seed, quiet)?;
             }
             let enc = ObservationEncoder::new(&cfg.observation, vb)?;
             encode_all(ds, chosen, cfg, threads, quiet, |x| {

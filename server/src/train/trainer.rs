@@ -184,16 +184,7 @@ fn prepare_data(
         .image_encoder
         .clone()
         .unwrap_or_else(efficientnet::default_path);
-    let latents = encode_episodes(
-        ds,
-        &chosen,
-        model_cfg,
-        store,
-        &pretrained,
-        tcfg.seed,
-        tcfg.threads,
-        job.quiet,
-    )?;
+    let latents = encode_episodes(ds, &chosen, model_cfg, store, &pretrained, tcfg, job.quiet)?;
     let raw: Vec<(Vec<f32>, Vec<f32>)> = latents
         .into_iter()
         .zip(&chosen)
