@@ -1,10 +1,14 @@
 //! AdamW with state that can be saved and restored (candle's keeps its moments private),
 //! plus global-norm gradient clipping. The update is one pass over each variable's values in
-//! plain f32 loops: written as tensor ops it was a dozen passes, each allocating.
+//! plain f32 loops, in place: written as tensor ops it was a dozen passes, each allocating, and
+//! copying the gradients and weights out and back allocated ~100 MB a step that the kernel had
+//! to zero (half of a two-thread step's serial time).
 
 use anyhow::Context;
 use candle_core::backprop::GradStore;
-use candle_core::{Tensor, Var};
+use candle_core::{CpuStorage, InplaceOp1, Layout, Storage, Tensor, Var};
+use rayon::prelude::*;
+use std::cell::RefCell;
 use std::collections::HashMap;
 use std::path::Path;
 
@@ -29,6 +33,8 @@ pub struct AdamW {
     /// First and second moments, one flat buffer per variable.
     m: Vec<Vec<f32>>,
     v: Vec<Vec<f32>>,
+    /// Per variable, the merged gradient of a sharded step (kept: allocated once).
+    scratch: Vec<Vec<f32>>,
     /// Steps taken.
     pub t: u64,
     /// Hyper-parameters (the learning rate may be changed between steps).
@@ -43,10 +49,12 @@ impl AdamW {
             .map(|(_, v)| vec![0f32; v.elem_count()])
             .collect();
         let v = m.clone();
+        let scratch = vars.iter().map(|_| Vec::new()).collect();
         Ok(Self {
             vars,
             m,
             v,
+            scratch,
             t: 0,
             params,
         })
@@ -57,63 +65,74 @@ impl AdamW {
         self.vars.iter().map(|(_, v)| v)
     }
 
-    /// Each variable's gradient as flat values (None where it has none) and their global norm.
-    fn gradients(&self, grads: &GradStore) -> candle_core::Result<(Vec<Option<Vec<f32>>>, f64)> {
-        let mut total = 0f64;
-        let flat = self
-            .vars
-            .iter()
-            .map(|(_, var)| {
-                grads
-                    .get(var)
-                    .map(|g| {
-                        let g = g.flatten_all()?.to_vec1::<f32>()?;
-                        total += g.iter().map(|&x| f64::from(x * x)).sum::<f64>();
-                        Ok(g)
-                    })
-                    .transpose()
-            })
-            .collect::<candle_core::Result<Vec<_>>>()?;
-        Ok((flat, total.sqrt()))
-    }
-
     /// One step; gradients are scaled down to norm `clip` first when `clip > 0`. Returns the
     /// gradient norm before clipping.
     pub fn step(&mut self, grads: &GradStore, clip: f64) -> candle_core::Result<f64> {
-        let (flat, norm) = self.gradients(grads)?;
+        self.step_shards(std::slice::from_ref(grads), &[1.0], clip, None)
+    }
+
+    /// One step on the gradient `Σᵢ wᵢ·gᵢ` of the shards' stores (`weights` their share of the
+    /// batch), merged element by element as it is used, so no merged gradient is ever allocated.
+    /// With a `pool` the variables are updated on its threads; each variable's arithmetic is the
+    /// same on any thread, so the result does not depend on the pool. Returns the norm before
+    /// clipping.
+    pub fn step_shards(
+        &mut self,
+        stores: &[GradStore],
+        weights: &[f64],
+        clip: f64,
+        pool: Option<&rayon::ThreadPool>,
+    ) -> candle_core::Result<f64> {
+        let grads: Vec<Vec<(Tensor, f32)>> = self
+            .vars
+            .iter()
+            .map(|(_, var)| {
+                stores
+                    .iter()
+                    .zip(weights)
+                    .filter_map(|(store, &w)| {
+                        store.get(var).map(|g| Ok((g.contiguous()?, w as f32)))
+                    })
+                    .collect()
+            })
+            .collect::<candle_core::Result<_>>()?;
+        let mut work: Vec<_> = self
+            .vars
+            .iter()
+            .zip(&grads)
+            .zip(self.m.iter_mut().zip(self.v.iter_mut()))
+            .zip(self.scratch.iter_mut())
+            .filter(|(((_, g), _), _)| !g.is_empty())
+            .map(|(((var, g), moments), scratch)| (var, g, moments, scratch))
+            .collect();
+        // Pass 1: the merged gradient (into the variable's scratch buffer when there is more
+        // than one store) and its squared norm, per variable, summed in variable order.
+        let sums = on_pool(pool, || {
+            work.par_iter_mut()
+                .map(|(_, g, _, scratch)| with_slices(g, |s| Ok(merge_into(s, scratch))))
+                .collect::<candle_core::Result<Vec<f64>>>()
+        })?;
+        let norm = sums.iter().sum::<f64>().sqrt();
         let scale = if clip > 0.0 && norm > clip {
             clip / norm
         } else {
             1.0
         };
         self.t += 1;
-        let p = self.params;
-        let (bc1, bc2) = (
-            1.0 - p.beta1.powi(self.t as i32),
-            1.0 - p.beta2.powi(self.t as i32),
-        );
-        let f = |x: f64| x as f32;
-        let (scale, b1, b2, eps) = (f(scale), f(p.beta1), f(p.beta2), f(p.eps));
-        let (c1, c2) = (f(1.0 - p.beta1), f(1.0 - p.beta2));
-        let (inv_bc1, inv_bc2, lr, decay) = (
-            f(1.0 / bc1),
-            f(1.0 / bc2),
-            f(p.lr),
-            f(1.0 - p.lr * p.weight_decay),
-        );
-        for (i, ((_, var), g)) in self.vars.iter().zip(flat).enumerate() {
-            let Some(g) = g else { continue };
-            let mut w = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
-            let (m, v) = (&mut self.m[i], &mut self.v[i]);
-            for (((w, &g), m), v) in w.iter_mut().zip(&g).zip(m.iter_mut()).zip(v.iter_mut()) {
-                let g = g * scale;
-                *m = *m * b1 + g * c1;
-                *v = *v * b2 + g * g * c2;
-                let update = (*m * inv_bc1) / ((*v * inv_bc2).sqrt() + eps);
-                *w = *w * decay - update * lr;
-            }
-            var.set(&Tensor::from_vec(w, var.shape(), var.device())?)?;
-        }
+        let k = Constants::new(&self.params, self.t, scale);
+        on_pool(pool, || {
+            work.into_par_iter()
+                .try_for_each(|((_, var), g, (m, v), scratch)| {
+                    with_slices(g, |s| {
+                        let merged = if is_single(s) { s[0].0 } else { &scratch[..] };
+                        var.as_tensor().inplace_op1(&Update {
+                            grad: merged,
+                            moments: RefCell::new((m, v)),
+                            k,
+                        })
+                    })
+                })
+        })?;
         Ok(norm)
     }
 
@@ -150,6 +169,127 @@ impl AdamW {
                 );
                 *moment = t.flatten_all()?.to_vec1::<f32>()?;
             }
+        }
+        Ok(())
+    }
+}
+
+/// The step's constants in f32, as the update uses them.
+#[derive(Clone, Copy)]
+struct Constants {
+    scale: f32,
+    b1: f32,
+    b2: f32,
+    c1: f32,
+    c2: f32,
+    inv_bc1: f32,
+    inv_bc2: f32,
+    eps: f32,
+    lr: f32,
+    decay: f32,
+}
+
+impl Constants {
+    fn new(p: &AdamWParams, t: u64, scale: f64) -> Self {
+        let f = |x: f64| x as f32;
+        Self {
+            scale: f(scale),
+            b1: f(p.beta1),
+            b2: f(p.beta2),
+            c1: f(1.0 - p.beta1),
+            c2: f(1.0 - p.beta2),
+            inv_bc1: f(1.0 / (1.0 - p.beta1.powi(t as i32))),
+            inv_bc2: f(1.0 / (1.0 - p.beta2.powi(t as i32))),
+            eps: f(p.eps),
+            lr: f(p.lr),
+            decay: f(1.0 - p.lr * p.weight_decay),
+        }
+    }
+}
+
+/// One store at weight 1: its gradient is the merged one, used as it is.
+fn is_single(grads: &[(&[f32], f32)]) -> bool {
+    matches!(grads, [(_, w)] if *w == 1.0)
+}
+
+/// Writes `Σⱼ wⱼ·gⱼ` into `out` (left empty for a single store at weight 1) and returns the
+/// merged gradient's squared norm, summed in f64 in element order.
+fn merge_into(grads: &[(&[f32], f32)], out: &mut Vec<f32>) -> f64 {
+    let square = |x: f32| f64::from(x * x);
+    if is_single(grads) {
+        return grads[0].0.iter().map(|&x| square(x)).sum();
+    }
+    let (g0, w0) = grads[0];
+    out.clear();
+    out.extend(g0.iter().map(|&x| x * w0));
+    for &(g, w) in &grads[1..] {
+        for (o, &x) in out.iter_mut().zip(g) {
+            *o += x * w;
+        }
+    }
+    out.iter().map(|&x| square(x)).sum()
+}
+
+/// Runs `f` on the stores' gradients of one variable as f32 slices with their weights.
+fn with_slices<R>(
+    grads: &[(Tensor, f32)],
+    f: impl FnOnce(&[(&[f32], f32)]) -> candle_core::Result<R>,
+) -> candle_core::Result<R> {
+    let guards: Vec<_> = grads.iter().map(|(t, _)| t.storage_and_layout()).collect();
+    let slices = guards
+        .iter()
+        .zip(grads)
+        .map(|((storage, layout), (_, w))| Ok((f32_slice(storage, layout)?, *w)))
+        .collect::<candle_core::Result<Vec<_>>>()?;
+    f(&slices)
+}
+
+fn f32_slice<'a>(storage: &'a Storage, layout: &Layout) -> candle_core::Result<&'a [f32]> {
+    match (storage, layout.contiguous_offsets()) {
+        (Storage::Cpu(CpuStorage::F32(v)), Some((start, end))) => Ok(&v[start..end]),
+        _ => candle_core::bail!("AdamW needs contiguous f32 gradients on the CPU"),
+    }
+}
+
+/// `f` on `pool`'s threads, or on this thread.
+fn on_pool<R: Send>(pool: Option<&rayon::ThreadPool>, f: impl FnOnce() -> R + Send) -> R {
+    match pool {
+        Some(p) => p.install(f),
+        None => f(),
+    }
+}
+
+/// The update of one variable's values in place, with its moments.
+struct Update<'a> {
+    grad: &'a [f32],
+    moments: RefCell<(&'a mut Vec<f32>, &'a mut Vec<f32>)>,
+    k: Constants,
+}
+
+impl InplaceOp1 for Update<'_> {
+    fn name(&self) -> &'static str {
+        "adamw-update"
+    }
+
+    fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> candle_core::Result<()> {
+        let (CpuStorage::F32(values), Some((start, end))) = (storage, layout.contiguous_offsets())
+        else {
+            candle_core::bail!("AdamW needs contiguous f32 variables on the CPU");
+        };
+        let w = &mut values[start..end];
+        let mut moments = self.moments.borrow_mut();
+        let (m, v) = &mut *moments;
+        let k = self.k;
+        if self.grad.len() != w.len() || m.len() != w.len() {
+            candle_core::bail!("AdamW: gradient and variable sizes differ");
+        }
+        let rows = w.iter_mut().zip(m.iter_mut()).zip(v.iter_mut());
+        for (((w, m), v), &g) in rows.zip(self.grad) {
+            let g = g * k.scale;
+            *m = *m * k.b1 + g * k.c1;
+            *v = *v * k.b2 + g * g * k.c2;
+            let update = (*m * k.inv_bc1) / ((*v * k.inv_bc2).sqrt() + k.eps);
+            *w = *w * k.decay - update * k.lr;
         }
         Ok(())
     }
@@ -202,6 +342,58 @@ mod tests {
         restored.load(&path)?;
         assert_eq!((&restored.m, &restored.v), (&opt.m, &opt.v));
         std::fs::remove_dir_all(&dir)?;
+        Ok(())
+    }
+
+    /// loss = mean over rows of (x·w)²: a step on two shards' stores, weighted by their rows,
+    /// on a two-thread pool, is the full batch's step (up to float summation order).
+    #[test]
+    fn a_step_on_shards_is_the_full_batch_step() -> anyhow::Result<()> {
+        let x = Tensor::new(
+            &[
+                [1f32, 2., 3.],
+                [0., 1., -1.],
+                [2., 2., 0.],
+                [-1., 0., 1.],
+                [3., 1., 1.],
+            ],
+            &Device::Cpu,
+        )?;
+        let params = AdamWParams {
+            lr: 0.01,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay: 0.1,
+        };
+        let w0 = [0.5f32, -1.0, 2.0];
+        let (full_w, shard_w) = (
+            Var::from_slice(&w0, 3, &Device::Cpu)?,
+            Var::from_slice(&w0, 3, &Device::Cpu)?,
+        );
+        let mut full = AdamW::new(vec![("w".into(), full_w.clone())], params)?;
+        let mut sharded = AdamW::new(vec![("w".into(), shard_w.clone())], params)?;
+        let loss = |w: &Var, x: &Tensor| x.broadcast_mul(w.as_tensor())?.sum(1)?.sqr()?.mean_all();
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build()?;
+        for _ in 0..3 {
+            let norm = full.step(&loss(&full_w, &x)?.backward()?, 5.0)?;
+            let stores = [
+                loss(&shard_w, &x.narrow(0, 0, 2)?)?.backward()?,
+                loss(&shard_w, &x.narrow(0, 2, 3)?)?.backward()?,
+            ];
+            let shard_norm = sharded.step_shards(&stores, &[0.4, 0.6], 5.0, Some(&pool))?;
+            assert!(
+                (norm - shard_norm).abs() < 1e-4 * norm,
+                "{norm} vs {shard_norm}"
+            );
+        }
+        let (a, b) = (
+            full_w.as_tensor().to_vec1::<f32>()?,
+            shard_w.as_tensor().to_vec1::<f32>()?,
+        );
+        for (p, q) in a.iter().zip(&b) {
+            assert!((p - q).abs() < 1e-5, "{a:?} vs {b:?}");
+        }
         Ok(())
     }
 }

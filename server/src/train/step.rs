@@ -6,7 +6,7 @@
 use super::adamw::{AdamW, AdamWParams};
 use super::batches::{Batch, LatentData};
 use super::config::TrainConfig;
-use super::parallel::{merge_grads, shard_ranges};
+use super::parallel::shard_ranges;
 use crate::policy::diffusion;
 use crate::policy::layers::keep_mask;
 use crate::policy::model::{Condition, Policy, SkillDiffuser, names};
@@ -236,7 +236,10 @@ pub fn train_step(
             codes.extend(idx);
         }
     }
-    main_opt.step(&merged(main_grads, &weights, main_opt)?, tcfg.grad_clip)?;
+    let pool = (main_grads.len() > 1)
+        .then(|| workers(tcfg.threads))
+        .transpose()?;
+    main_opt.step_shards(&main_grads, &weights, tcfg.grad_clip, pool)?;
     if let Policy::Planner {
         condition: Condition::Skills { vq, .. },
         ..
@@ -244,7 +247,7 @@ pub fn train_step(
     {
         vq.ema_update(&Tensor::cat(&codes_in, 0)?, &codes, rng)?;
     }
-    inv_opt.step(&merged(inv_grads, &weights, inv_opt)?, 0.0)?;
+    inv_opt.step_shards(&inv_grads, &weights, 0.0, pool)?;
     codes.sort_unstable();
     codes.dedup();
     Ok(StepLosses {
@@ -253,14 +256,6 @@ pub fn train_step(
         inverse: l_inv,
         codes_used: codes.len(),
     })
-}
-
-/// The shards' gradients of `opt`'s variables as one store (one shard: its own store, unchanged).
-fn merged(mut stores: Vec<GradStore>, weights: &[f64], opt: &AdamW) -> anyhow::Result<GradStore> {
-    if stores.len() == 1 {
-        return Ok(stores.remove(0));
-    }
-    Ok(merge_grads(stores, weights, opt.vars())?)
 }
 
 /// Flat BC: regress the (normalised) action from language + the current latent.
