@@ -13,7 +13,7 @@ use crate::policy::model::{Condition, Policy, SkillDiffuser, names};
 use crate::policy::params::ParamStore;
 use crate::policy::rng::Rng;
 use anyhow::bail;
-use candle_core::Tensor;
+use candle_core::{CpuStorage, InplaceOp2, Layout, Tensor};
 use candle_core::backprop::GradStore;
 use serde::{Deserialize, Serialize};
 
@@ -278,14 +278,48 @@ fn flat_step(
     })
 }
 
-/// `ema ← decay·ema + (1 − decay)·w` for every U-Net weight (decay 0: a copy).
+/// `ema ← decay·ema + (1 − decay)·w` for every U-Net weight (decay 0: a copy), in place.
 pub(crate) fn update_ema(store: &ParamStore, decay: f64) -> anyhow::Result<()> {
     for (name, var) in store.vars_with_prefix(&[&names::all_of(names::UNET)]) {
         let ema = store
             .get(&names::ema_of(&name))
             .expect("EMA created with the model: this is a bug");
-        let v = ((ema.as_tensor() * decay)? + (var.as_tensor() * (1.0 - decay))?)?;
-        ema.set(&v)?;
+        ema.as_tensor()
+            .inplace_op2(var.as_tensor(), &EmaUpdate { decay })?;
     }
     Ok(())
+}
+
+/// The EMA step on one weight, element for element what `ema·d + w·(1 − d)` as tensor ops
+/// computed (each product plus 0, as candle's affine does), without the three fresh buffers.
+struct EmaUpdate {
+    decay: f64,
+}
+
+impl InplaceOp2 for EmaUpdate {
+    fn name(&self) -> &'static str {
+        "ema-update"
+    }
+
+    fn cpu_fwd(
+        &self,
+        ema: &mut CpuStorage,
+        ema_l: &Layout,
+        w: &CpuStorage,
+        w_l: &Layout,
+    ) -> candle_core::Result<()> {
+        let (CpuStorage::F32(e), CpuStorage::F32(w), Some((e0, e1)), Some((w0, w1))) =
+            (ema, w, ema_l.contiguous_offsets(), w_l.contiguous_offsets())
+        else {
+            candle_core::bail!("the EMA update needs contiguous f32 weights on the CPU");
+        };
+        if e1 - e0 != w1 - w0 {
+            candle_core::bail!("the EMA and its weight differ in size");
+        }
+        let (d, c) = (self.decay as f32, (1.0 - self.decay) as f32);
+        for (e, &w) in e[e0..e1].iter_mut().zip(&w[w0..w1]) {
+            *e = (*e * d + 0.0) + (w * c + 0.0);
+        }
+        Ok(())
+    }
 }
