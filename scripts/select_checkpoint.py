@@ -89,6 +89,8 @@ def main() -> None:
     p.add_argument("--suite", choices=["mt10", "lorel", "lorel-compose"], required=True)
     p.add_argument("--out", type=pathlib.Path, required=True)
     p.add_argument("--install", action="store_true", help="copy the best checkpoint into --run")
+    p.add_argument("--chosen", type=int, help="the step chosen by another criterion (e.g. a "
+                   "second validation set), marked and installed instead of the best here")
     p.add_argument("--every", type=int, default=1,
                    help="validate only the kept checkpoints whose step is a multiple of this "
                         "(ones validated before are always in the curve)")
@@ -102,6 +104,11 @@ def main() -> None:
     curve = [validate(step, ck, a) for step, ck in found]
     # Ties go to the later checkpoint: more training at the same validation success.
     best = max(curve, key=lambda c: (c["task_average"], c["step"]))
+    if a.chosen is not None:
+        picked = next((c for c in curve if c["step"] == a.chosen), None)
+        if picked is None:
+            raise SystemExit(f"--chosen {a.chosen}: no validated checkpoint at that step")
+        best = picked
     a.out.mkdir(parents=True, exist_ok=True)
     summary = {"run": str(a.run), "suite": a.suite, "validation_args": a.eval_args,
                "chosen_step": best["step"], "curve": curve, "losses": losses(a.run)}
