@@ -13,8 +13,8 @@ use crate::policy::model::{Condition, Policy, SkillDiffuser, names};
 use crate::policy::params::ParamStore;
 use crate::policy::rng::Rng;
 use anyhow::bail;
-use candle_core::{CpuStorage, InplaceOp2, Layout, Tensor};
 use candle_core::backprop::GradStore;
+use candle_core::{CpuStorage, InplaceOp2, Layout, Tensor};
 use serde::{Deserialize, Serialize};
 
 /// Losses of one step.
