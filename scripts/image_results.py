@@ -31,6 +31,7 @@ RUNS = {"images": [
     ("mt10", "mt10-ref-random", "random policy"),
     ("mt10", "mt10-ref-expert", "scripted experts"),
     ("lorel", "lorel-image", "SkillDiffuser (EfficientNet + PCA; the state model's recipe: instruction in the low level, context 40, guidance 3.0; paired play, 13,058 episodes; action gain)"),
+    ("lorel", "lorel-image-pairs-lang-diffuser", "Lang Diffuser, same paired image play, gain rule and validation (step 8,000)"),
     ("lorel", "lorel-image-standardised", "SkillDiffuser, standardised skip, action gain, 9,735 episodes (shipped before)"),
     ("lorel", "lorel-image-plain-skip", "SkillDiffuser, plain skip, no gain"),
     # Before: 3,275 play episodes, the planner blind to the observation, the paper's skill read-out.
