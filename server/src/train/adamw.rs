@@ -1,8 +1,8 @@
 //! AdamW with state that can be saved and restored (candle's keeps its moments private),
 //! plus global-norm gradient clipping. The update is one pass over each variable's values in
 //! plain f32 loops, in place: written as tensor ops it was a dozen passes, each allocating, and
-//! copying the gradients and weights out and back allocated ~100 MB a step that the kernel had
-//! to zero (half of a two-thread step's serial time).
+//! merging the shards' gradients by tensor ops and copying gradients and weights out and back
+//! was most of a two-thread step's serial time (docs/speed.md, "The optimiser in place").
 
 use anyhow::Context;
 use candle_core::backprop::GradStore;
@@ -300,19 +300,21 @@ mod tests {
     use super::*;
     use candle_core::Device;
 
+    const PARAMS: AdamWParams = AdamWParams {
+        lr: 0.01,
+        beta1: 0.9,
+        beta2: 0.999,
+        eps: 1e-8,
+        weight_decay: 0.1,
+    };
+
     /// Two steps on `w` with the loss `Σ g·w` (constant gradient `g`) against AdamW's closed form.
     #[test]
     fn steps_follow_the_closed_form_and_save_and_load_the_moments() -> anyhow::Result<()> {
         let w0 = [0.5f32, -1.0, 2.0];
         let g = [0.3f32, -0.2, 4.0];
         let var = Var::from_slice(&w0, 3, &Device::Cpu)?;
-        let params = AdamWParams {
-            lr: 0.01,
-            beta1: 0.9,
-            beta2: 0.999,
-            eps: 1e-8,
-            weight_decay: 0.1,
-        };
+        let params = PARAMS;
         let mut opt = AdamW::new(vec![("w".into(), var.clone())], params)?;
         let gt = Tensor::from_slice(&g, 3, &Device::Cpu)?;
         for _ in 0..2 {
@@ -359,13 +361,7 @@ mod tests {
             ],
             &Device::Cpu,
         )?;
-        let params = AdamWParams {
-            lr: 0.01,
-            beta1: 0.9,
-            beta2: 0.999,
-            eps: 1e-8,
-            weight_decay: 0.1,
-        };
+        let params = PARAMS;
         let w0 = [0.5f32, -1.0, 2.0];
         let (full_w, shard_w) = (
             Var::from_slice(&w0, 3, &Device::Cpu)?,

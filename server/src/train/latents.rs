@@ -73,43 +73,55 @@ pub fn encode_episodes(
             let features =
                 encode_all(ds, chosen, cfg, threads, quiet, |x| Ok(net.forward_u8(&x)?))?;
             let (h, w, c) = efficientnet::feature_shape(img.height, img.width, blocks);
-            let f = h * w * c;
-            let t0 = Instant::now();
-            let total: usize = features.iter().map(|v| v.len() / f).sum();
-            let every = total.div_ceil(PCA_ROWS).max(1);
-            let rows: Vec<f32> = features
-                .iter()
-                .flat_map(|v| v.chunks(f))
-                .step_by(every)
-                .flatten()
-                .copied()
-                .collect();
-            let (mean, weight, kept) = fit_pca(&rows, f, img.latent_dim, 0)?;
-            store.insert(&names::under(names::OBS_ENCODER, "projection.mean"), &mean)?;
-            store.insert(
-                &names::under(names::OBS_ENCODER, "projection.weight"),
-                &weight,
-            )?;
-            if !quiet {
-                eprintln!(
-                    "PCA {f} → {} on {} frames in {:.1} s: {:.1}% of the variance kept",
-                    img.latent_dim,
-                    rows.len() / f,
-                    t0.elapsed().as_secs_f64(),
-                    100.0 * kept
-                );
-            }
-            let proj = Projection::new(f, img.latent_dim, vb.pp("projection"))?;
-            features
-                .into_iter()
-                .map(|v| {
-                    let n = v.len() / f;
-                    let x = Tensor::from_vec(v, (n, f), &Device::Cpu)?;
-                    Ok(proj.forward(&x)?.flatten_all()?.to_vec1::<f32>()?)
-                })
-                .collect()
+            project_with_pca(features, h * w * c, img.latent_dim, store, quiet)
         }
     }
+}
+
+/// Fits a PCA to `latent_dim` on (at most `PCA_ROWS` evenly spaced) frames of `f` features,
+/// stores it as `obs_encoder.projection.*`, and returns every episode's projected latents.
+fn project_with_pca(
+    features: Vec<Vec<f32>>,
+    f: usize,
+    latent_dim: usize,
+    store: &ParamStore,
+    quiet: bool,
+) -> anyhow::Result<Vec<Vec<f32>>> {
+    let vb = store.var_builder().pp(names::OBS_ENCODER);
+    let t0 = Instant::now();
+    let total: usize = features.iter().map(|v| v.len() / f).sum();
+    let every = total.div_ceil(PCA_ROWS).max(1);
+    let rows: Vec<f32> = features
+        .iter()
+        .flat_map(|v| v.chunks(f))
+        .step_by(every)
+        .flatten()
+        .copied()
+        .collect();
+    let (mean, weight, kept) = fit_pca(&rows, f, latent_dim, 0)?;
+    store.insert(&names::under(names::OBS_ENCODER, "projection.mean"), &mean)?;
+    store.insert(
+        &names::under(names::OBS_ENCODER, "projection.weight"),
+        &weight,
+    )?;
+    if !quiet {
+        eprintln!(
+            "PCA {f} → {} on {} frames in {:.1} s: {:.1}% of the variance kept",
+            latent_dim,
+            rows.len() / f,
+            t0.elapsed().as_secs_f64(),
+            100.0 * kept
+        );
+    }
+    let proj = Projection::new(f, latent_dim, vb.pp("projection"))?;
+    features
+        .into_iter()
+        .map(|v| {
+            let n = v.len() / f;
+            let x = Tensor::from_vec(v, (n, f), &Device::Cpu)?;
+            Ok(proj.forward(&x)?.flatten_all()?.to_vec1::<f32>()?)
+        })
+        .collect()
 }
 
 /// Runs `encode` over every chosen episode's frames in chunks, the episodes split into
