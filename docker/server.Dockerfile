@@ -10,6 +10,7 @@ WORKDIR /src
 COPY Cargo.toml Cargo.lock rust-toolchain.toml ./
 COPY proto proto
 COPY server server
+COPY vendor vendor
 # No debug line tables in the image (the workspace profile keeps them for profiling): 30 MB, not 130.
 RUN CARGO_PROFILE_RELEASE_DEBUG=false cargo build --release --locked --bin skilldiffuser
 COPY scripts/setup-encoder.sh scripts/convert_efficientnet.py scripts/
