@@ -1,6 +1,6 @@
 //! `skilldiffuser bench-train`: the wall time of the trainer's own step for a model config, on
 //! synthetic data of the config's shapes (no dataset or encoder needed), beside the machine's
-//! sgemm rate: where making training fast starts (docs/speed.md).
+//! sgemm rate: where making training fast starts (docs/training-speed.md).
 
 use crate::bench::{median, probes, resolve};
 use crate::policy::language_mlp::PlannerKind;

@@ -27,7 +27,7 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 /// Keeps freed memory mapped instead of handing it back to the kernel. A training step frees and
 /// allocates the same buffer sizes every step; with mimalloc's default purge delay (10 ms) the next
 /// step pays a page fault and a zeroed page for each of them again (2–3% of a default-config step on
-/// a quiet machine, more under load; docs/speed.md). The process's footprint stays at its peak, which for training is bounded by
+/// a quiet machine, more under load; docs/training-speed.md). The process's footprint stays at its peak, which for training is bounded by
 /// the batch; the server keeps the default.
 pub fn keep_freed_memory() {
     // `mi_option_purge_delay` in mimalloc's `mi_option_e` (15 in the v2 and v3 headers that

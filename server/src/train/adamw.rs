@@ -2,7 +2,7 @@
 //! plus global-norm gradient clipping. The update is one pass over each variable's values in
 //! plain f32 loops, in place: written as tensor ops it was a dozen passes, each allocating, and
 //! merging the shards' gradients by tensor ops and copying gradients and weights out and back
-//! was most of a two-thread step's serial time (docs/speed.md, "The optimiser in place").
+//! was most of a two-thread step's serial time (docs/training-speed.md, "The optimiser in place").
 
 use anyhow::Context;
 use candle_core::backprop::GradStore;
