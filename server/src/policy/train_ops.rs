@@ -14,9 +14,21 @@ use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tenso
 /// GroupNorm's ε (PyTorch's default, as in the primitive [`super::conv1d::GroupNorm`]).
 const EPS: f32 = 1e-5;
 
-/// A contiguous f32 tensor's data, copied out.
+/// A contiguous f32 tensor's data, copied out (for small operands: weights and biases).
 fn f32s(t: &Tensor) -> Result<Vec<f32>> {
     t.contiguous()?.flatten_all()?.to_vec1::<f32>()
+}
+
+/// `f` on a tensor's f32 data, borrowed where it lies when the tensor is contiguous (a copy
+/// otherwise): a backward reads its input and its gradient once, so copying them out first
+/// was a pass of its own.
+fn with_f32s<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
+    let t = t.contiguous()?; // the same storage when it already is
+    let (storage, layout) = t.storage_and_layout();
+    let candle_core::Storage::Cpu(cpu) = &*storage else {
+        bail!("training ops run on the CPU")
+    };
+    f(contiguous("a backward", cpu, layout)?)
 }
 
 fn contiguous<'a>(op: &str, storage: &'a CpuStorage, layout: &Layout) -> Result<&'a [f32]> {
@@ -109,7 +121,7 @@ impl CustomOp3 for GroupNormMishOp {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (b, l, c) = x.dims3()?;
-        let (xv, wv, bv, dy) = (f32s(x)?, f32s(w)?, f32s(bias)?, f32s(grad)?);
+        let (wv, bv) = (f32s(w)?, f32s(bias)?);
         let (mut dx, mut dw, mut db) = (vec![0f32; b * l * c], vec![0f32; c], vec![0f32; c]);
         let mut scratch = GroupNormMishGrad {
             weight: &wv,
@@ -120,22 +132,27 @@ impl CustomOp3 for GroupNormMishOp {
             xn: vec![0f32; l * c],
             dxn: vec![0f32; l * c],
         };
-        let simd = Simd::detect();
-        for ((sample, g), d) in xv
-            .chunks_exact(l * c)
-            .zip(dy.chunks_exact(l * c))
-            .zip(dx.chunks_exact_mut(l * c))
-        {
-            match simd {
-                #[cfg(target_arch = "x86_64")]
-                // SAFETY: the CPU has AVX-512F (`Simd::detect`).
-                Simd::Avx512 => unsafe { scratch.sample_avx512(sample, g, d) },
-                #[cfg(target_arch = "x86_64")]
-                // SAFETY: the CPU has AVX2 and FMA (`Simd::detect`).
-                Simd::Avx2 => unsafe { scratch.sample_avx2(sample, g, d) },
-                _ => scratch.sample(sample, g, d),
-            }
-        }
+        with_f32s(x, |xv| {
+            with_f32s(grad, |dy| {
+                let simd = Simd::detect();
+                for ((sample, g), d) in xv
+                    .chunks_exact(l * c)
+                    .zip(dy.chunks_exact(l * c))
+                    .zip(dx.chunks_exact_mut(l * c))
+                {
+                    match simd {
+                        #[cfg(target_arch = "x86_64")]
+                        // SAFETY: the CPU has AVX-512F (`Simd::detect`).
+                        Simd::Avx512 => unsafe { scratch.sample_avx512(sample, g, d) },
+                        #[cfg(target_arch = "x86_64")]
+                        // SAFETY: the CPU has AVX2 and FMA (`Simd::detect`).
+                        Simd::Avx2 => unsafe { scratch.sample_avx2(sample, g, d) },
+                        _ => scratch.sample(sample, g, d),
+                    }
+                }
+                Ok(())
+            })
+        })?;
         let dev = x.device();
         Ok((
             Some(Tensor::from_vec(dx, (b, l, c), dev)?),
@@ -269,13 +286,15 @@ impl CustomOp2 for AddOverRowsOp {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let (b, l, c) = x.dims3()?;
-        let dy = f32s(grad)?;
         let mut dv = vec![0f32; b * c];
-        for (sample, drow) in dy.chunks_exact(l * c).zip(dv.chunks_exact_mut(c)) {
-            for row in sample.chunks_exact(c) {
-                drow.iter_mut().zip(row).for_each(|(d, &g)| *d += g);
+        with_f32s(grad, |dy| {
+            for (sample, drow) in dy.chunks_exact(l * c).zip(dv.chunks_exact_mut(c)) {
+                for row in sample.chunks_exact(c) {
+                    drow.iter_mut().zip(row).for_each(|(d, &g)| *d += g);
+                }
             }
-        }
+            Ok(())
+        })?;
         Ok((
             Some(grad.clone()),
             Some(Tensor::from_vec(dv, (b, c), x.device())?),

@@ -4,6 +4,7 @@
 //! merging the shards' gradients by tensor ops and copying gradients and weights out and back
 //! was most of a two-thread step's serial time (docs/training-speed.md, "The optimiser in place").
 
+use super::adamw_loops::{Constants, Merged};
 use anyhow::Context;
 use candle_core::backprop::GradStore;
 use candle_core::{CpuStorage, InplaceOp1, Layout, Storage, Tensor, Var};
@@ -83,33 +84,37 @@ impl AdamW {
         clip: f64,
         pool: Option<&rayon::ThreadPool>,
     ) -> candle_core::Result<f64> {
-        let grads: Vec<Vec<(Tensor, f32)>> = self
+        let mut grads: Vec<Vec<(Tensor, f32)>> = self
             .vars
             .iter()
             .map(|(_, var)| {
                 stores
                     .iter()
                     .zip(weights)
-                    .filter_map(|(store, &w)| {
-                        store.get(var).map(|g| Ok((g.contiguous()?, w as f32)))
-                    })
+                    .filter_map(|(store, &w)| store.get(var).map(|g| Ok((g.clone(), w as f32))))
                     .collect()
             })
             .collect::<candle_core::Result<_>>()?;
         let mut work: Vec<_> = self
             .vars
             .iter()
-            .zip(&grads)
+            .zip(grads.iter_mut())
             .zip(self.m.iter_mut().zip(self.v.iter_mut()))
             .zip(self.scratch.iter_mut())
             .filter(|(((_, g), _), _)| !g.is_empty())
             .map(|(((var, g), moments), scratch)| (var, g, moments, scratch))
             .collect();
-        // Pass 1: the merged gradient (into the variable's scratch buffer when there is more
-        // than one store) and its squared norm, per variable, summed in variable order.
+        // Pass 1: the squared norm of each variable's merged gradient, summed in variable order
+        // (up to two stores are merged as they are read, more through the scratch buffer). A
+        // transposed gradient (a Linear's weight) is made contiguous here, on the pool.
         let sums = on_pool(pool, || {
             work.par_iter_mut()
-                .map(|(_, g, _, scratch)| with_slices(g, |s| Ok(merge_into(s, scratch))))
+                .map(|(_, g, _, scratch)| {
+                    for (t, _) in g.iter_mut() {
+                        *t = t.contiguous()?;
+                    }
+                    with_slices(g, |s| Ok(Merged::of(s, scratch).squared_norm()))
+                })
                 .collect::<candle_core::Result<Vec<f64>>>()
         })?;
         let norm = sums.iter().sum::<f64>().sqrt();
@@ -119,14 +124,13 @@ impl AdamW {
             1.0
         };
         self.t += 1;
-        let k = Constants::new(&self.params, self.t, scale);
+        let k = constants(&self.params, self.t, scale);
         on_pool(pool, || {
             work.into_par_iter()
                 .try_for_each(|((_, var), g, (m, v), scratch)| {
                     with_slices(g, |s| {
-                        let merged = if is_single(s) { s[0].0 } else { &scratch[..] };
                         var.as_tensor().inplace_op1(&Update {
-                            grad: merged,
+                            grad: Merged::of(s, scratch),
                             moments: RefCell::new((m, v)),
                             k,
                         })
@@ -174,60 +178,20 @@ impl AdamW {
     }
 }
 
-/// The step's constants in f32, as the update uses them.
-#[derive(Clone, Copy)]
-struct Constants {
-    scale: f32,
-    b1: f32,
-    b2: f32,
-    c1: f32,
-    c2: f32,
-    inv_bc1: f32,
-    inv_bc2: f32,
-    eps: f32,
-    lr: f32,
-    decay: f32,
-}
-
-impl Constants {
-    fn new(p: &AdamWParams, t: u64, scale: f64) -> Self {
-        let f = |x: f64| x as f32;
-        Self {
-            scale: f(scale),
-            b1: f(p.beta1),
-            b2: f(p.beta2),
-            c1: f(1.0 - p.beta1),
-            c2: f(1.0 - p.beta2),
-            inv_bc1: f(1.0 / (1.0 - p.beta1.powi(t as i32))),
-            inv_bc2: f(1.0 / (1.0 - p.beta2.powi(t as i32))),
-            eps: f(p.eps),
-            lr: f(p.lr),
-            decay: f(1.0 - p.lr * p.weight_decay),
-        }
+fn constants(p: &AdamWParams, t: u64, scale: f64) -> Constants {
+    let f = |x: f64| x as f32;
+    Constants {
+        scale: f(scale),
+        b1: f(p.beta1),
+        b2: f(p.beta2),
+        c1: f(1.0 - p.beta1),
+        c2: f(1.0 - p.beta2),
+        inv_bc1: f(1.0 / (1.0 - p.beta1.powi(t as i32))),
+        inv_bc2: f(1.0 / (1.0 - p.beta2.powi(t as i32))),
+        eps: f(p.eps),
+        lr: f(p.lr),
+        decay: f(1.0 - p.lr * p.weight_decay),
     }
-}
-
-/// One store at weight 1: its gradient is the merged one, used as it is.
-fn is_single(grads: &[(&[f32], f32)]) -> bool {
-    matches!(grads, [(_, w)] if *w == 1.0)
-}
-
-/// Writes `Σⱼ wⱼ·gⱼ` into `out` (left empty for a single store at weight 1) and returns the
-/// merged gradient's squared norm, summed in f64 in element order.
-fn merge_into(grads: &[(&[f32], f32)], out: &mut Vec<f32>) -> f64 {
-    let square = |x: f32| f64::from(x * x);
-    if is_single(grads) {
-        return grads[0].0.iter().map(|&x| square(x)).sum();
-    }
-    let (g0, w0) = grads[0];
-    out.clear();
-    out.extend(g0.iter().map(|&x| x * w0));
-    for &(g, w) in &grads[1..] {
-        for (o, &x) in out.iter_mut().zip(g) {
-            *o += x * w;
-        }
-    }
-    out.iter().map(|&x| square(x)).sum()
 }
 
 /// Runs `f` on the stores' gradients of one variable as f32 slices with their weights.
@@ -261,7 +225,7 @@ fn on_pool<R: Send>(pool: Option<&rayon::ThreadPool>, f: impl FnOnce() -> R + Se
 
 /// The update of one variable's values in place, with its moments.
 struct Update<'a> {
-    grad: &'a [f32],
+    grad: Merged<'a>,
     moments: RefCell<(&'a mut Vec<f32>, &'a mut Vec<f32>)>,
     k: Constants,
 }
@@ -279,18 +243,10 @@ impl InplaceOp1 for Update<'_> {
         let w = &mut values[start..end];
         let mut moments = self.moments.borrow_mut();
         let (m, v) = &mut *moments;
-        let k = self.k;
-        if self.grad.len() != w.len() || m.len() != w.len() {
+        if self.grad.len() != w.len() || m.len() != w.len() || v.len() != w.len() {
             candle_core::bail!("AdamW: gradient and variable sizes differ");
         }
-        let rows = w.iter_mut().zip(m.iter_mut()).zip(v.iter_mut());
-        for (((w, m), v), &g) in rows.zip(self.grad) {
-            let g = g * k.scale;
-            *m = *m * k.b1 + g * k.c1;
-            *v = *v * k.b2 + g * g * k.c2;
-            let update = (*m * k.inv_bc1) / ((*v * k.inv_bc2).sqrt() + k.eps);
-            *w = *w * k.decay - update * k.lr;
-        }
+        self.grad.update(w, m, v, self.k);
         Ok(())
     }
 }

@@ -1,6 +1,7 @@
 //! Training: the dataset format, latent batches, the optimiser and the loop.
 
 pub mod adamw;
+mod adamw_loops;
 pub mod batches;
 pub mod config;
 pub mod dataset;

@@ -1,6 +1,6 @@
 //! The training convolution's patches as one differentiable op.
 
-use super::{contiguous, f32s};
+use super::{contiguous, with_f32s};
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor, bail};
 
 /// A convolution's patches: zero-padded `x (B, L, C)` → `(B, L_out, k·C)`, tap-major (row `t`
@@ -38,15 +38,14 @@ impl CustomOp1 for Im2colOp {
         let (b, l, c, l_out) = self.dims(xl.shape())?;
         let x = contiguous(self.name(), xs, xl)?;
         let k = self.k;
-        let mut out = vec![0f32; b * l_out * k * c];
-        for (sample, dst) in x
-            .chunks_exact(l * c)
-            .zip(out.chunks_exact_mut(l_out * k * c))
-        {
-            for (t, row) in dst.chunks_exact_mut(k * c).enumerate() {
-                for (j, tap) in row.chunks_exact_mut(c).enumerate() {
-                    if let Some(i) = self.source(t, j, l) {
-                        tap.copy_from_slice(&sample[i * c..(i + 1) * c]);
+        // Written in order, tap by tap (a copy or zeros), so the output is never zero-filled first.
+        let mut out = Vec::with_capacity(b * l_out * k * c);
+        for sample in x.chunks_exact(l * c) {
+            for t in 0..l_out {
+                for j in 0..k {
+                    match self.source(t, j, l) {
+                        Some(i) => out.extend_from_slice(&sample[i * c..(i + 1) * c]),
+                        None => out.resize(out.len() + c, 0.0),
                     }
                 }
             }
@@ -57,21 +56,23 @@ impl CustomOp1 for Im2colOp {
     fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
         let (b, l, c, l_out) = self.dims(x.shape())?;
         let k = self.k;
-        let dy = f32s(grad)?;
         let mut dx = vec![0f32; b * l * c];
-        for (sample, src) in dx
-            .chunks_exact_mut(l * c)
-            .zip(dy.chunks_exact(l_out * k * c))
-        {
-            for (t, row) in src.chunks_exact(k * c).enumerate() {
-                for (j, tap) in row.chunks_exact(c).enumerate() {
-                    if let Some(i) = self.source(t, j, l) {
-                        let d = &mut sample[i * c..(i + 1) * c];
-                        d.iter_mut().zip(tap).for_each(|(d, &g)| *d += g);
+        with_f32s(grad, |dy| {
+            for (sample, src) in dx
+                .chunks_exact_mut(l * c)
+                .zip(dy.chunks_exact(l_out * k * c))
+            {
+                for (t, row) in src.chunks_exact(k * c).enumerate() {
+                    for (j, tap) in row.chunks_exact(c).enumerate() {
+                        if let Some(i) = self.source(t, j, l) {
+                            let d = &mut sample[i * c..(i + 1) * c];
+                            d.iter_mut().zip(tap).for_each(|(d, &g)| *d += g);
+                        }
                     }
                 }
             }
-        }
+            Ok(())
+        })?;
         Ok(Some(Tensor::from_vec(dx, (b, l, c), x.device())?))
     }
 }

@@ -1,6 +1,6 @@
 //! LayerNorm as one differentiable op (the skill predictor's and the language MLP's norms).
 
-use super::{contiguous, f32s};
+use super::{contiguous, f32s, with_f32s};
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, bail};
 
 /// LayerNorm over the last dimension of a contiguous `(…, C)`: `x̂ · weight + bias`, with
@@ -66,30 +66,36 @@ impl CustomOp3 for LayerNormOp {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let c = channels(self.name(), x.shape(), w.shape())?;
-        let (xv, wv, dy) = (f32s(x)?, f32s(w)?, f32s(grad)?);
-        let (mut dx, mut dw, mut db) = (vec![0f32; xv.len()], vec![0f32; c], vec![0f32; c]);
-        // Per row: dx = rstd · (dx̂ − mean(dx̂) − x̂ · mean(dx̂ · x̂)), dx̂ = dy · weight.
-        let mut xn = vec![0f32; c];
-        for ((row, g), d) in xv
-            .chunks_exact(c)
-            .zip(dy.chunks_exact(c))
-            .zip(dx.chunks_exact_mut(c))
-        {
-            let (mean, rstd) = row_stats(row, self.eps);
-            let (mut sum1, mut sum2) = (0f32, 0f32);
-            for i in 0..c {
-                xn[i] = (row[i] - mean) * rstd;
-                dw[i] += g[i] * xn[i];
-                db[i] += g[i];
-                let dxn = g[i] * wv[i];
-                sum1 += dxn;
-                sum2 += dxn * xn[i];
-            }
-            let (m1, m2) = (sum1 / c as f32, sum2 / c as f32);
-            for i in 0..c {
-                d[i] = rstd * (g[i] * wv[i] - m1 - xn[i] * m2);
-            }
-        }
+        let wv = f32s(w)?;
+        let n = x.elem_count();
+        let (mut dx, mut dw, mut db) = (vec![0f32; n], vec![0f32; c], vec![0f32; c]);
+        with_f32s(x, |xv| {
+            with_f32s(grad, |dy| {
+                // Per row: dx = rstd · (dx̂ − mean(dx̂) − x̂ · mean(dx̂ · x̂)), dx̂ = dy · weight.
+                let mut xn = vec![0f32; c];
+                for ((row, g), d) in xv
+                    .chunks_exact(c)
+                    .zip(dy.chunks_exact(c))
+                    .zip(dx.chunks_exact_mut(c))
+                {
+                    let (mean, rstd) = row_stats(row, self.eps);
+                    let (mut sum1, mut sum2) = (0f32, 0f32);
+                    for i in 0..c {
+                        xn[i] = (row[i] - mean) * rstd;
+                        dw[i] += g[i] * xn[i];
+                        db[i] += g[i];
+                        let dxn = g[i] * wv[i];
+                        sum1 += dxn;
+                        sum2 += dxn * xn[i];
+                    }
+                    let (m1, m2) = (sum1 / c as f32, sum2 / c as f32);
+                    for i in 0..c {
+                        d[i] = rstd * (g[i] * wv[i] - m1 - xn[i] * m2);
+                    }
+                }
+                Ok(())
+            })
+        })?;
         let dev = x.device();
         Ok((
             Some(Tensor::from_vec(dx, x.shape(), dev)?),
