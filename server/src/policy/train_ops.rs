@@ -210,12 +210,16 @@ impl GroupNormMishGrad<'_> {
             }
         }
         let count = (x.len() / c * cg) as f32;
-        let mean_of = |s: &[f32], ch: usize| {
-            let g = ch / cg;
-            s[g * cg..(g + 1) * cg].iter().sum::<f32>() / count
+        // Each group's mean once, then spread over its channels (summing a group per channel
+        // cost cg times the work: at 256 channels over two positions, 16 times the main loop).
+        let per_channel = |s: &[f32]| -> Vec<f32> {
+            let means: Vec<f32> = s
+                .chunks_exact(cg)
+                .map(|g| g.iter().sum::<f32>() / count)
+                .collect();
+            (0..c).map(|ch| means[ch / cg]).collect()
         };
-        let m1: Vec<f32> = (0..c).map(|ch| mean_of(s1, ch)).collect();
-        let m2: Vec<f32> = (0..c).map(|ch| mean_of(s2, ch)).collect();
+        let (m1, m2) = (per_channel(s1), per_channel(s2));
         let (m1, m2) = (&m1[..c], &m2[..c]);
         for (d, (nr, dr)) in dx
             .chunks_exact_mut(c)
