@@ -4,7 +4,7 @@
 //! merging the shards' gradients by tensor ops and copying gradients and weights out and back
 //! was most of a two-thread step's serial time (docs/training-speed.md, "The optimiser in place").
 
-use super::adamw_loops::{Constants, Merged};
+use super::adamw_loops::{Constants, Merged, transposed};
 use anyhow::Context;
 use candle_core::backprop::GradStore;
 use candle_core::{CpuStorage, InplaceOp1, Layout, Storage, Tensor, Var};
@@ -111,7 +111,7 @@ impl AdamW {
             work.par_iter_mut()
                 .map(|(_, g, _, scratch)| {
                     for (t, _) in g.iter_mut() {
-                        *t = t.contiguous()?;
+                        *t = contiguous_gradient(t)?;
                     }
                     with_slices(g, |s| Ok(Merged::of(s, scratch).squared_norm()))
                 })
@@ -191,6 +191,19 @@ fn constants(p: &AdamWParams, t: u64, scale: f64) -> Constants {
         eps: f(p.eps),
         lr: f(p.lr),
         decay: f(1.0 - p.lr * p.weight_decay),
+    }
+}
+
+/// `t`, contiguous: a transposed matrix (a Linear weight's gradient) by a tiled transpose.
+fn contiguous_gradient(t: &Tensor) -> candle_core::Result<Tensor> {
+    match *t.dims() {
+        _ if t.is_contiguous() => Ok(t.clone()),
+        [r, c] if t.stride() == [1, r] => {
+            let source = t.t()?; // (c, r), contiguous
+            let out = with_slices(&[(source, 1.0)], |s| Ok(transposed(s[0].0, r, c)))?;
+            Tensor::from_vec(out, (r, c), t.device())
+        }
+        _ => t.contiguous(),
     }
 }
 

@@ -93,8 +93,8 @@ impl<'a> Merged<'a> {
     #[inline(always)]
     fn squared_norm_with(self) -> f64 {
         match self {
-            Self::One(g) | Self::Buffer(g) => lanes_of_squares([(g, 1.0)]),
-            Self::Two(a, b) => lanes_of_squares([a, b]),
+            Self::One(g) | Self::Buffer(g) => norm_of_one(g),
+            Self::Two(a, b) => norm_of_two(a, b),
         }
     }
 
@@ -113,35 +113,60 @@ impl<'a> Merged<'a> {
     }
 }
 
-/// `Σ x²` over `Σⱼ wⱼ·gⱼ` for the stores `gs` (one or two), in [`NORM_LANES`] partial sums.
+/// `Σ x²` over `g`, in [`NORM_LANES`] partial sums (element `i` in lane `i mod NORM_LANES`).
 #[inline(always)]
-fn lanes_of_squares<const S: usize>(gs: [(&[f32], f32); S]) -> f64 {
-    let n = gs[0].0.len();
-    let full = n / NORM_LANES * NORM_LANES;
-    let merged = |i: usize| gs.iter().fold(0.0, |acc, &(g, w)| acc + g[i] * w);
+fn norm_of_one(g: &[f32]) -> f64 {
     let mut acc = [0f64; NORM_LANES];
-    let add = |acc: &mut [f64; NORM_LANES], x: [f32; NORM_LANES]| {
-        for (a, x) in acc.iter_mut().zip(x) {
-            *a += f64::from(x * x);
+    let chunks = g.chunks_exact(NORM_LANES);
+    let tail = chunks.remainder();
+    for c in chunks {
+        let c = &c[..NORM_LANES];
+        for l in 0..NORM_LANES {
+            acc[l] += f64::from(c[l] * c[l]);
         }
-    };
-    for base in (0..full).step_by(NORM_LANES) {
-        let chunks = gs.map(|(g, w)| {
-            (
-                <&[f32; NORM_LANES]>::try_from(&g[base..base + NORM_LANES]).expect("8 wide"),
-                w,
-            )
-        });
-        let x: [f32; NORM_LANES] =
-            std::array::from_fn(|l| chunks.iter().fold(0.0, |acc, (c, w)| acc + c[l] * w));
-        add(&mut acc, x);
     }
-    let mut tail = [0f32; NORM_LANES];
-    for (t, i) in tail.iter_mut().zip(full..n) {
-        *t = merged(i);
+    for (a, &x) in acc.iter_mut().zip(tail) {
+        *a += f64::from(x * x);
     }
-    add(&mut acc, tail); // zeros add nothing
     acc.iter().sum()
+}
+
+/// [`norm_of_one`] of `a·wa + b·wb`, merged as it is read.
+#[inline(always)]
+fn norm_of_two((a, wa): (&[f32], f32), (b, wb): (&[f32], f32)) -> f64 {
+    let mut acc = [0f64; NORM_LANES];
+    let (ca, cb) = (a.chunks_exact(NORM_LANES), b.chunks_exact(NORM_LANES));
+    let tail = ca.remainder().iter().zip(cb.remainder());
+    for (ca, cb) in ca.zip(cb) {
+        let (ca, cb) = (&ca[..NORM_LANES], &cb[..NORM_LANES]);
+        for l in 0..NORM_LANES {
+            let x = ca[l] * wa + cb[l] * wb;
+            acc[l] += f64::from(x * x);
+        }
+    }
+    for (acc, (&a, &b)) in acc.iter_mut().zip(tail) {
+        let x = a * wa + b * wb;
+        *acc += f64::from(x * x);
+    }
+    acc.iter().sum()
+}
+
+/// The `(r, c)` transpose of row-major `src (c, r)`, in tiles that stay in cache (a Linear
+/// weight's gradient arrives transposed; candle's strided copy walked it element by element).
+pub(super) fn transposed(src: &[f32], r: usize, c: usize) -> Vec<f32> {
+    const TILE: usize = 32;
+    assert_eq!(src.len(), r * c, "transpose of a {c}×{r} matrix");
+    let mut out = vec![0f32; r * c];
+    for i0 in (0..r).step_by(TILE) {
+        for j0 in (0..c).step_by(TILE) {
+            for i in i0..(i0 + TILE).min(r) {
+                for j in j0..(j0 + TILE).min(c) {
+                    out[i * c + j] = src[j * r + i];
+                }
+            }
+        }
+    }
+    out
 }
 
 #[inline(always)]
@@ -157,10 +182,47 @@ fn adamw(w: &mut [f32], m: &mut [f32], v: &mut [f32], k: Constants, g: impl Fn(u
     }
 }
 
+/// [`norm_of_one`] / [`norm_of_two`] with the [`NORM_LANES`] partial sums in one register:
+/// LLVM keeps them in 2-wide halves, which made the norm pass as slow as the update.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 fn norm_avx512(g: Merged) -> f64 {
-    g.squared_norm_with() // the same loops, vectorised 16 wide
+    use std::arch::x86_64::*;
+    let (a, b) = match g {
+        Merged::One(g) | Merged::Buffer(g) => ((g, 1.0), None),
+        Merged::Two(a, b) => (a, Some(b)),
+    };
+    let n = a.0.len();
+    let full = n / NORM_LANES * NORM_LANES;
+    let mut acc = _mm512_setzero_pd();
+    for base in (0..full).step_by(NORM_LANES) {
+        // SAFETY: base + NORM_LANES ≤ full ≤ the length of both slices (one variable's stores).
+        let x = unsafe {
+            let xa = _mm256_loadu_ps(a.0.as_ptr().add(base));
+            match b {
+                None => xa,
+                Some((b, wb)) => _mm256_add_ps(
+                    _mm256_mul_ps(xa, _mm256_set1_ps(a.1)),
+                    _mm256_mul_ps(
+                        _mm256_loadu_ps(b[..n].as_ptr().add(base)),
+                        _mm256_set1_ps(wb),
+                    ),
+                ),
+            }
+        };
+        acc = _mm512_add_pd(acc, _mm512_cvtps_pd(_mm256_mul_ps(x, x)));
+    }
+    let mut lanes = [0f64; NORM_LANES];
+    // SAFETY: `lanes` holds eight f64.
+    unsafe { _mm512_storeu_pd(lanes.as_mut_ptr(), acc) };
+    for (lane, i) in lanes.iter_mut().zip(full..n) {
+        let x = match b {
+            None => a.0[i],
+            Some((b, wb)) => a.0[i] * a.1 + b[i] * wb,
+        };
+        *lane += f64::from(x * x);
+    }
+    lanes.iter().sum()
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -253,5 +315,17 @@ mod tests {
             Merged::of(&[(&g0[..], 1.0)], &mut buffer),
             Merged::One(_)
         ));
+    }
+
+    #[test]
+    fn transposes_ragged_tiles() {
+        let (r, c) = (70, 33); // neither a multiple of the tile
+        let src: Vec<f32> = (0..r * c).map(|x| x as f32).collect(); // (c, r)
+        let out = transposed(&src, r, c);
+        for i in 0..r {
+            for j in 0..c {
+                assert_eq!(out[i * c + j], src[j * r + i]);
+            }
+        }
     }
 }
