@@ -175,6 +175,52 @@ struct GroupNormMishGrad<'a> {
     dxn: Vec<f32>,
 }
 
+/// The per-channel sums one row of a sample adds to.
+struct RowSums<'a> {
+    dw: &'a mut [f32],
+    db: &'a mut [f32],
+    s1: &'a mut [f32],
+    s2: &'a mut [f32],
+}
+
+/// One row `(C)` of the backward: x̂ and dx̂ into `nr`, `dr`, and the row's share of the sums.
+/// Every slice is its own argument so the compiler knows they do not overlap (slices reached
+/// through a struct's fields it cannot tell apart, and it left this loop scalar).
+#[inline(always)]
+fn grad_row(
+    xr: &[f32],
+    gr: &[f32],
+    nr: &mut [f32],
+    dr: &mut [f32],
+    (w, b): (&[f32], &[f32]),
+    (rstd, shift): (&[f32], &[f32]),
+    sums: RowSums,
+) {
+    let c = xr.len();
+    let RowSums { dw, db, s1, s2 } = sums;
+    let (gr, nr, dr, w, b, rstd, shift) = (
+        &gr[..c],
+        &mut nr[..c],
+        &mut dr[..c],
+        &w[..c],
+        &b[..c],
+        &rstd[..c],
+        &shift[..c],
+    );
+    let (dw, db, s1, s2) = (&mut dw[..c], &mut db[..c], &mut s1[..c], &mut s2[..c]);
+    for ch in 0..c {
+        let n = xr[ch] * rstd[ch] + shift[ch];
+        let dz = gr[ch] * mish_slope(n * w[ch] + b[ch]);
+        dw[ch] += dz * n;
+        db[ch] += dz;
+        let d = dz * w[ch];
+        s1[ch] += d;
+        s2[ch] += d * n;
+        nr[ch] = n;
+        dr[ch] = d;
+    }
+}
+
 impl GroupNormMishGrad<'_> {
     #[inline(always)]
     fn sample(&mut self, x: &[f32], dy: &[f32], dx: &mut [f32]) {
@@ -196,18 +242,16 @@ impl GroupNormMishGrad<'_> {
                 .chunks_exact_mut(c)
                 .zip(self.dxn.chunks_exact_mut(c)),
         ) {
-            let (xr, gr, nr, dr) = (&xr[..c], &gr[..c], &mut nr[..c], &mut dr[..c]);
-            for ch in 0..c {
-                let n = xr[ch] * rstd_c[ch] + shift_c[ch];
-                let dz = gr[ch] * mish_slope(n * w[ch] + b[ch]);
-                dw[ch] += dz * n;
-                db[ch] += dz;
-                let d = dz * w[ch];
-                s1[ch] += d;
-                s2[ch] += d * n;
-                nr[ch] = n;
-                dr[ch] = d;
-            }
+            let sums = RowSums { dw, db, s1, s2 };
+            grad_row(
+                &xr[..c],
+                &gr[..c],
+                &mut nr[..c],
+                &mut dr[..c],
+                (w, b),
+                (rstd_c, shift_c),
+                sums,
+            );
         }
         let count = (x.len() / c * cg) as f32;
         // Each group's mean once, then spread over its channels (summing a group per channel
