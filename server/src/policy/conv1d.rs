@@ -135,47 +135,26 @@ impl Conv {
     }
 }
 
-impl Conv {
-    /// The taps that meet the input at length `l` as `(first, count, padding)` of the same
-    /// convolution restricted to them: the others only ever multiply padding. At the U-Net's
-    /// deepest length (2 positions, k = 5, padding 2) only the middle three taps do, and those
-    /// layers hold most of the weights, so the training matmuls skip 40% of their work there.
-    fn live_taps(&self, l: usize) -> Result<(usize, usize, (usize, usize))> {
-        let padded = l + self.pad.0 + self.pad.1;
-        if l == 0 || padded < self.k {
-            candle_core::bail!("conv: kernel {} over {padded} padded positions", self.k)
-        }
-        let l_out = padded + 1 - self.k;
-        // tap j meets input t + j − pad.0 ∈ [0, l) for some output t ∈ [0, l_out)
-        let first = self.pad.0.saturating_sub(l_out - 1);
-        let last = (l - 1 + self.pad.0).min(self.k - 1);
-        // when last < k − 1 this is l_out − 1 ≥ 0
-        let pad_end = self.pad.1 - (self.k - 1 - last);
-        Ok((first, last + 1 - first, (self.pad.0 - first, pad_end)))
-    }
-}
-
 impl Module for Conv {
     /// `(B, L, C_in)` → `(B, L + pad − k + 1, C_out)`.
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
         if let Some(packed) = &self.packed {
             return self.packed_forward(packed, xs, 1);
         }
-        let (b, l, c_in) = xs.dims3()?;
-        let (first, k, pad) = self.live_taps(l)?;
-        let patches = if k == 1 && pad == (0, 0) {
+        let (b, _, c_in) = xs.dims3()?;
+        let patches = if self.k == 1 && self.pad == (0, 0) {
             xs.contiguous()?
         } else {
-            xs.contiguous()?.apply_op1(Im2colOp { k, pad })? // (B, L_out, k·C_in), tap-major
+            xs.contiguous()?.apply_op1(Im2colOp {
+                k: self.k,
+                pad: self.pad,
+            })? // (B, L_out, k·C_in), tap-major like the weight
         };
         let l_out = patches.dim(1)?;
         let c_out = self.bias.dim(0)?;
-        let w = self
-            .weight
-            .narrow(0, first, k)?
-            .reshape((k * c_in, c_out))?;
+        let w = self.weight.reshape((self.k * c_in, c_out))?;
         patches
-            .reshape((b * l_out, k * c_in))?
+            .reshape((b * l_out, self.k * c_in))?
             .matmul(&w)?
             .unsqueeze(0)? // (1, B·L_out, C_out)
             .apply_op2(&self.bias.unsqueeze(0)?, AddOverRowsOp)? // bias gradient: one column sum
@@ -277,31 +256,5 @@ impl Module for ConvBlock {
                 },
             ),
         }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::policy::params::ParamStore;
-    use candle_core::Device;
-
-    /// Restricted to the taps that meet the input, the training convolution still computes the
-    /// full one (its frozen twin reads every tap), at lengths where taps drop out and where none do.
-    #[test]
-    fn live_taps_compute_the_full_convolution() -> Result<()> {
-        let store = ParamStore::new(5);
-        let conv = Conv::new(6, 4, 5, (2, 2), store.var_builder())?;
-        let frozen = conv.frozen(WeightPrecision::F32)?;
-        let mut rng = crate::policy::rng::Rng::new(1);
-        for (l, taps) in [(1, 1), (2, 3), (3, 5), (8, 5)] {
-            assert_eq!(conv.live_taps(l)?.1, taps, "length {l}");
-            let x = Tensor::from_vec(rng.normal_vec(2 * l * 6), (2, l, 6), &Device::Cpu)?;
-            let (want, got) = (frozen.forward(&x)?, conv.forward(&x)?);
-            assert_eq!(got.dims(), want.dims());
-            let err = (got - want)?.abs()?.max_all()?.to_scalar::<f32>()?;
-            assert!(err < 1e-5, "length {l}: max error {err}");
-        }
-        Ok(())
     }
 }
