@@ -105,7 +105,8 @@ impl AdamW {
             .map(|(((var, g), moments), scratch)| (var, g, moments, scratch))
             .collect();
         // Pass 1: the squared norm of each variable's merged gradient, summed in variable order
-        // (up to two stores are merged as they are read, more through the scratch buffer). A
+        // (up to two stores are merged as they are read, more written once into the scratch
+        // buffer, which pass 2 reads). A
         // transposed gradient (a Linear's weight) is made contiguous here, on the pool.
         let sums = on_pool(pool, || {
             work.par_iter_mut()
@@ -130,7 +131,7 @@ impl AdamW {
                 .try_for_each(|((_, var), g, (m, v), scratch)| {
                     with_slices(g, |s| {
                         var.as_tensor().inplace_op1(&Update {
-                            grad: Merged::of(s, scratch),
+                            grad: Merged::written(s, scratch),
                             moments: RefCell::new((m, v)),
                             k,
                         })
@@ -313,6 +314,27 @@ mod tests {
         restored.load(&path)?;
         assert_eq!((&restored.m, &restored.v), (&opt.m, &opt.v));
         std::fs::remove_dir_all(&dir)?;
+        Ok(())
+    }
+
+    /// A Linear weight's gradient arrives transposed; the tiled copy gives candle's values.
+    #[test]
+    fn transposed_gradients_are_made_contiguous_as_candle_would() -> anyhow::Result<()> {
+        let w = Var::from_slice(&[0.5f32, -1.0, 2.0, 0.25, 3.0, -0.5], (2, 3), &Device::Cpu)?;
+        let x = Tensor::new(&[[1f32, 2., 3.], [0., -1., 4.]], &Device::Cpu)?;
+        let grads = x
+            .matmul(&w.as_tensor().t()?)?
+            .sqr()?
+            .sum_all()?
+            .backward()?;
+        let g = grads.get(w.as_tensor()).expect("w has a gradient");
+        assert!(
+            !g.is_contiguous(),
+            "the case under test: a transposed gradient"
+        );
+        let got = contiguous_gradient(g)?;
+        assert!(got.is_contiguous());
+        assert_eq!(got.to_vec2::<f32>()?, g.contiguous()?.to_vec2::<f32>()?);
         Ok(())
     }
 

@@ -37,23 +37,34 @@ pub(super) enum Merged<'a> {
 }
 
 impl<'a> Merged<'a> {
-    /// The merged gradient of `grads`, written into `buffer` only when there are more than two.
+    /// The merged gradient of `grads`, written into `buffer` only when there are more than two
+    /// stores (or one at another weight).
     pub(super) fn of(grads: &[(&'a [f32], f32)], buffer: &'a mut Vec<f32>) -> Self {
+        if Self::needs_buffer(grads) {
+            let (g0, w0) = grads[0];
+            buffer.clear();
+            buffer.extend(g0.iter().map(|&x| x * w0));
+            for &(g, w) in &grads[1..] {
+                for (o, &x) in buffer.iter_mut().zip(g) {
+                    *o += x * w;
+                }
+            }
+        }
+        Self::written(grads, buffer)
+    }
+
+    /// The same gradient as [`Merged::of`] once `of` has written `buffer` (the update pass reads
+    /// what the norm pass merged instead of merging again).
+    pub(super) fn written(grads: &[(&'a [f32], f32)], buffer: &'a [f32]) -> Self {
         match grads {
             [(g, w)] if *w == 1.0 => Self::One(g),
             [a, b] => Self::Two(*a, *b),
-            _ => {
-                let (g0, w0) = grads[0];
-                buffer.clear();
-                buffer.extend(g0.iter().map(|&x| x * w0));
-                for &(g, w) in &grads[1..] {
-                    for (o, &x) in buffer.iter_mut().zip(g) {
-                        *o += x * w;
-                    }
-                }
-                Self::Buffer(buffer)
-            }
+            _ => Self::Buffer(buffer),
         }
+    }
+
+    fn needs_buffer(grads: &[(&'a [f32], f32)]) -> bool {
+        matches!(Self::written(grads, &[]), Self::Buffer(_))
     }
 
     pub(super) fn len(&self) -> usize {
