@@ -191,7 +191,7 @@ fn bench_config(name: &str, args: &BenchArgs, probes: &Probes) -> anyhow::Result
         let (macs, bytes) = model
             .unet()
             .context("bench measures diffusion planners; this config is flat_bc")?
-            .cost_per_sample(cfg.horizon);
+            .cost_per_sample(cfg.horizon)?;
         for &sampler in &samplers {
             let steps = sampler.steps(cfg.diffusion.schedule.timesteps);
             for &b in &args.batches {

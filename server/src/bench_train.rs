@@ -84,7 +84,7 @@ fn forward_macs(model: &SkillDiffuser, tokens: usize) -> anyhow::Result<usize> {
     };
     let unet = unet
         .frozen(WeightPrecision::F32)?
-        .cost_per_sample(cfg.horizon)
+        .cost_per_sample(cfg.horizon)?
         .0;
     let d = cfg.observation.latent_dim();
     let skills = if cfg.planner == PlannerKind::SkillDiffuser {

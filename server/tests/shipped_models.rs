@@ -3,7 +3,10 @@
 //! shipped checkpoint's plans fails here.
 //!
 //! The fixture (`tests/fixtures/shipped-plans.json`) holds, per model, the sha256 of its weights
-//! and three steps of skills, plans and actions for a fixed observation, instruction and seed.
+//! and three steps of skills, plans and actions for a fixed observation, instruction and seed, as
+//! the server plans them (the U-Net frozen onto its packed kernels). The training path (the
+//! unfrozen U-Net, which training's own evaluations plan with) must agree with them closely: its
+//! matmuls block and round differently, so bit-identity is not asked of it.
 //! Rewrite it after retraining a shipped model with `SKILLDIFFUSER_BLESS=1 cargo test --release
 //! --test shipped_models`.
 
@@ -82,10 +85,15 @@ fn observation(model: &SkillDiffuser, step: usize) -> Observation {
     }
 }
 
-fn run(dir: &Path) -> RecordedModel {
-    let model = checkpoint::load(dir)
+/// Three steps of `dir`'s checkpoint, its U-Net frozen as `serve` freezes it or left as training
+/// runs it.
+fn run(dir: &Path, as_served: bool) -> RecordedModel {
+    let mut model = checkpoint::load(dir)
         .unwrap_or_else(|e| panic!("{}: {e:#}", dir.display()))
         .model;
+    if as_served {
+        model.freeze_unet(Default::default()).unwrap();
+    }
     let emb = common::encoder().encode(INSTRUCTION).unwrap();
     let mut episode = EpisodeState::new(SEED);
     let mut steps = Vec::new();
@@ -138,6 +146,28 @@ fn bits(v: &[f32]) -> Vec<u32> {
     v.iter().map(|x| x.to_bits()).collect()
 }
 
+/// Plans and actions agree to a relative 1e-3: what different kernels' rounding may move.
+fn assert_close(name: &str, got: &RecordedModel, want: &RecordedModel) {
+    for (k, (g, w)) in got.steps.iter().zip(&want.steps).enumerate() {
+        assert_eq!(
+            (g.skill, g.replanned),
+            (w.skill, w.replanned),
+            "{name} step {k}"
+        );
+        for (a, b) in g
+            .plan
+            .iter()
+            .chain(&g.action)
+            .zip(w.plan.iter().chain(&w.action))
+        {
+            assert!(
+                (a - b).abs() <= 1e-3 * (1.0 + b.abs()),
+                "{name} step {k}: {a} vs {b}"
+            );
+        }
+    }
+}
+
 #[test]
 fn every_shipped_checkpoint_plans_as_recorded() {
     let vector_unit = vector_unit();
@@ -146,7 +176,7 @@ fn every_shipped_checkpoint_plans_as_recorded() {
         .map(|d| {
             (
                 d.file_name().unwrap().to_string_lossy().into_owned(),
-                run(d),
+                run(d, true),
             )
         })
         .collect();
@@ -176,29 +206,27 @@ fn every_shipped_checkpoint_plans_as_recorded() {
             got.weights_sha256, want.weights_sha256,
             "{name}: weights changed since the fixture was written (bless it if retrained)"
         );
-        for (k, (g, w)) in got.steps.iter().zip(&want.steps).enumerate() {
-            assert_eq!(
-                (g.skill, g.replanned),
-                (w.skill, w.replanned),
-                "{name} step {k}"
-            );
-            if vector_unit == fixture.vector_unit {
+        if vector_unit == fixture.vector_unit {
+            for (k, (g, w)) in got.steps.iter().zip(&want.steps).enumerate() {
+                assert_eq!(
+                    (g.skill, g.replanned),
+                    (w.skill, w.replanned),
+                    "{name} step {k}"
+                );
                 assert_eq!(bits(&g.plan), bits(&w.plan), "{name} step {k}: plan");
                 assert_eq!(bits(&g.action), bits(&w.action), "{name} step {k}: action");
-            } else {
-                // Other kernels round differently; the plans must still agree closely.
-                for (a, b) in g
-                    .plan
-                    .iter()
-                    .chain(&g.action)
-                    .zip(w.plan.iter().chain(&w.action))
-                {
-                    assert!(
-                        (a - b).abs() <= 1e-3 * (1.0 + b.abs()),
-                        "{name} step {k}: {a} vs {b}"
-                    );
-                }
             }
+        } else {
+            // Other kernels round differently; the plans must still agree closely.
+            assert_close(name, got, want);
         }
+    }
+}
+
+#[test]
+fn the_training_path_plans_close_to_the_served_one() {
+    for dir in shipped_dirs() {
+        let name = dir.file_name().unwrap().to_string_lossy().into_owned();
+        assert_close(&name, &run(&dir, false), &run(&dir, true));
     }
 }

@@ -9,6 +9,7 @@ use super::packed::{PackedMatrix, WeightPrecision};
 use super::train_ops::{AddOverRowsOp, GroupNormMishOp, Im2colOp};
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
+use std::ops::Range;
 use std::sync::Arc;
 
 /// A 1-D convolution over `(B, L, C)` sequences, as im2col + one matmul.
@@ -104,11 +105,6 @@ impl Conv {
         self.packed.as_ref().map_or(0, |p| p.bytes())
     }
 
-    /// Multiply-adds per output position: `k · C_in · C_out`.
-    pub fn macs_per_position(&self) -> usize {
-        self.weight.elem_count()
-    }
-
     /// The convolution at stride 2: outputs at even positions only.
     pub fn forward_stride2(&self, xs: &Tensor) -> Result<Tensor> {
         if let Some(packed) = &self.packed {
@@ -126,12 +122,51 @@ impl Conv {
         xs: &Tensor,
         stride: usize,
     ) -> Result<Tensor> {
+        let live = self.live_taps(xs.dim(1)?, stride)?;
         let xs = xs.pad_with_zeros(1, self.pad.0, self.pad.1)?.contiguous()?;
         xs.apply_op1_no_bwd(&PackedConv {
             packed: packed.clone(),
             kernel: self.k,
             stride,
+            live,
         })
+    }
+}
+
+impl Conv {
+    /// The taps that meet an input of length `l` at `stride`: the others only ever multiply
+    /// padding. At the U-Net's deepest length (2 positions, k = 5, padding 2) only the middle
+    /// three do, and those layers hold most of the weights, so training skips 40% of their
+    /// multiply-adds and planning 40% of the weights it streams there.
+    fn live_taps(&self, l: usize, stride: usize) -> Result<Range<usize>> {
+        let padded = l + self.pad.0 + self.pad.1;
+        if l == 0 || padded < self.k {
+            candle_core::bail!("conv: kernel {} over {padded} padded positions", self.k)
+        }
+        let l_out = (padded - self.k) / stride + 1;
+        // tap j meets input t·stride + j − pad.0 ∈ [0, l) for some output t
+        let meets = |j: usize| {
+            (0..l_out).any(|t| {
+                (t * stride + j)
+                    .checked_sub(self.pad.0)
+                    .is_some_and(|i| i < l)
+            })
+        };
+        let first = (0..self.k).find(|&j| meets(j)).unwrap_or(0);
+        let last = (0..self.k).rev().find(|&j| meets(j)).unwrap_or(self.k - 1);
+        Ok(first..last + 1)
+    }
+
+    /// Multiply-adds of a forward over an input of length `l` at `stride` (the live taps only),
+    /// and bytes of packed weights a frozen forward streams for it (0 before freezing).
+    pub fn cost(&self, l: usize, stride: usize) -> Result<(usize, usize)> {
+        let live = self.live_taps(l, stride)?.len();
+        let l_out = (l + self.pad.0 + self.pad.1 - self.k) / stride + 1;
+        let share = |total: usize| total / self.k * live;
+        Ok((
+            share(self.weight.elem_count()) * l_out,
+            share(self.packed_bytes()),
+        ))
     }
 }
 
@@ -141,20 +176,24 @@ impl Module for Conv {
         if let Some(packed) = &self.packed {
             return self.packed_forward(packed, xs, 1);
         }
-        let (b, _, c_in) = xs.dims3()?;
-        let patches = if self.k == 1 && self.pad == (0, 0) {
+        let (b, l, c_in) = xs.dims3()?;
+        let live = self.live_taps(l, 1)?;
+        let k = live.len();
+        // The same convolution over the live taps: padding shrinks by the taps left out.
+        let pad = (self.pad.0 - live.start, self.pad.1 - (self.k - live.end));
+        let patches = if k == 1 && pad == (0, 0) {
             xs.contiguous()?
         } else {
-            xs.contiguous()?.apply_op1(Im2colOp {
-                k: self.k,
-                pad: self.pad,
-            })? // (B, L_out, k·C_in), tap-major like the weight
+            xs.contiguous()?.apply_op1(Im2colOp { k, pad })? // (B, L_out, k·C_in), tap-major
         };
         let l_out = patches.dim(1)?;
         let c_out = self.bias.dim(0)?;
-        let w = self.weight.reshape((self.k * c_in, c_out))?;
+        let w = self
+            .weight
+            .narrow(0, live.start, k)?
+            .reshape((k * c_in, c_out))?;
         patches
-            .reshape((b * l_out, self.k * c_in))?
+            .reshape((b * l_out, k * c_in))?
             .matmul(&w)?
             .unsqueeze(0)? // (1, B·L_out, C_out)
             .apply_op2(&self.bias.unsqueeze(0)?, AddOverRowsOp)? // bias gradient: one column sum
@@ -256,5 +295,31 @@ impl Module for ConvBlock {
                 },
             ),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::policy::params::ParamStore;
+    use candle_core::Device;
+
+    /// Restricted to the taps that meet the input, the training convolution still computes the
+    /// full one (its frozen twin reads every tap), at lengths where taps drop out and where none do.
+    #[test]
+    fn live_taps_compute_the_full_convolution() -> Result<()> {
+        let store = ParamStore::new(5);
+        let conv = Conv::new(6, 4, 5, (2, 2), store.var_builder())?;
+        let frozen = conv.frozen(WeightPrecision::F32)?;
+        let mut rng = crate::policy::rng::Rng::new(1);
+        for (l, taps) in [(1, 1), (2, 3), (3, 5), (8, 5)] {
+            assert_eq!(conv.live_taps(l, 1)?.len(), taps, "length {l}");
+            let x = Tensor::from_vec(rng.normal_vec(2 * l * 6), (2, l, 6), &Device::Cpu)?;
+            let (want, got) = (frozen.forward(&x)?, conv.forward(&x)?);
+            assert_eq!(got.dims(), want.dims());
+            let err = (got - want)?.abs()?.max_all()?.to_scalar::<f32>()?;
+            assert!(err < 1e-5, "length {l}: max error {err}");
+        }
+        Ok(())
     }
 }

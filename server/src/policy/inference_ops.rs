@@ -31,6 +31,8 @@ pub struct PackedConv {
     pub packed: Arc<PackedMatrix>,
     pub kernel: usize,
     pub stride: usize,
+    /// The taps that meet the (unpadded) input; the others read only padding and are skipped.
+    pub live: std::ops::Range<usize>,
 }
 
 impl CustomOp1 for PackedConv {
@@ -54,7 +56,8 @@ impl CustomOp1 for PackedConv {
             .flat_map(|bi| (0..l_out).map(move |l| (bi * l_pad + l * self.stride) * c))
             .collect();
         let mut out = vec![0f32; b * l_out * n];
-        self.packed.matmul(x, &rows, &mut out);
+        let depth = self.live.start * c..self.live.end * c;
+        self.packed.matmul_over(x, &rows, depth, &mut out);
         Ok((CpuStorage::F32(out), Shape::from((b, l_out, n))))
     }
 }

@@ -16,6 +16,7 @@
 use super::inference_ops::Simd;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use std::ops::Range;
 
 /// Columns per panel: two AVX-512 registers.
 pub const NR: usize = 32;
@@ -113,19 +114,40 @@ impl PackedMatrix {
     }
 
     /// `out (M, N) = A · W + bias`, where row `r` of `A` is `a[row_starts[r] .. row_starts[r] + K]`.
+    pub fn matmul(&self, a: &[f32], row_starts: &[usize], out: &mut [f32]) {
+        self.matmul_over(a, row_starts, 0..self.k, out)
+    }
+
+    /// The same product over the rows `depth` of `W` (columns of `A`) only: the caller knows
+    /// `A` is zero in the others (a convolution's taps that meet only padding), so their weights
+    /// are not read. Each output is still `bias + Σ a·w` summed in order of K, so skipping those
+    /// exact zeros leaves the result's bits as they were.
     ///
     /// Inside a rayon pool of more than one thread (`serve --threads`, `bench --threads`), a
     /// product of at least [`PARALLEL_MIN_MACS`] splits its panels between the threads: each
     /// streams its own share of the weights, and every output element is computed by the same
     /// instructions in the same order, so the result does not depend on the thread count.
-    pub fn matmul(&self, a: &[f32], row_starts: &[usize], out: &mut [f32]) {
+    pub fn matmul_over(
+        &self,
+        a: &[f32],
+        row_starts: &[usize],
+        depth: Range<usize>,
+        out: &mut [f32],
+    ) {
         let (k, n, m) = (self.k, self.n, row_starts.len());
+        assert!(
+            depth.start < depth.end && depth.end <= k,
+            "depth {depth:?} out of K = {k}"
+        );
         assert!(row_starts.iter().all(|&s| s + k <= a.len()), "row out of A");
         assert_eq!(out.len(), m * n, "out is not M×N");
         let np = n.div_ceil(NR);
         let simd = Simd::detect();
         let threads = rayon::current_num_threads().min(np);
-        if threads > 1 && m * k * n >= PARALLEL_MIN_MACS {
+        let run = |panels: Range<usize>, c: &mut [f32]| {
+            self.panels_into(a, row_starts, depth.clone(), panels, c, simd)
+        };
+        if threads > 1 && m * depth.len() * n >= PARALLEL_MIN_MACS {
             let shares: Vec<_> = (0..threads)
                 .map(|t| np * t / threads..np * (t + 1) / threads)
                 .collect();
@@ -133,7 +155,7 @@ impl PackedMatrix {
                 .par_iter()
                 .map(|panels| {
                     let mut c = vec![0f32; m * panels.len() * NR];
-                    self.panels_into(a, row_starts, panels.clone(), &mut c, simd);
+                    run(panels.clone(), &mut c);
                     c
                 })
                 .collect();
@@ -148,47 +170,54 @@ impl PackedMatrix {
             return;
         }
         if np * NR == n {
-            self.panels_into(a, row_starts, 0..np, out, simd);
+            run(0..np, out);
         } else {
             // Whole panels accumulate in place; a ragged N goes through a padded buffer.
             let mut padded = vec![0f32; m * np * NR];
-            self.panels_into(a, row_starts, 0..np, &mut padded, simd);
+            run(0..np, &mut padded);
             for (dst, src) in out.chunks_exact_mut(n).zip(padded.chunks_exact(np * NR)) {
                 dst.copy_from_slice(&src[..n]);
             }
         }
     }
 
-    /// Columns of `panels` into `c (M, panels·NR)`, its column 0 at the first panel's.
+    /// Columns of `panels` into `c (M, panels·NR)`, its column 0 at the first panel's, summed
+    /// over the rows `depth` of W.
     fn panels_into(
         &self,
         a: &[f32],
         row_starts: &[usize],
-        panels: std::ops::Range<usize>,
+        depth: Range<usize>,
+        panels: Range<usize>,
         c: &mut [f32],
         simd: Simd,
     ) {
-        let (k, m) = (self.k, row_starts.len());
+        let m = row_starts.len();
         let np = self.n.div_ceil(NR);
         let ldc = panels.len() * NR;
-        for kb in (0..k).step_by(KC) {
-            let kc = KC.min(k - kb);
+        for kb in (0..self.k).step_by(KC) {
+            let kc = KC.min(self.k - kb);
+            // This block's share of `depth`: a contiguous run of its rows.
+            let (lo, hi) = (kb.max(depth.start), (kb + kc).min(depth.end));
+            if lo >= hi {
+                continue;
+            }
             for p in panels.clone() {
                 // The packed layout is [k block][panel][k in block][NR]; earlier blocks are full.
-                let offset = kb * np * NR + p * kc * NR;
+                let offset = kb * np * NR + p * kc * NR + (lo - kb) * NR;
                 for mb in (0..m).step_by(MR) {
                     let tile = Tile {
                         a,
                         rows: &row_starts[mb..(mb + MR).min(m)],
-                        kb,
-                        kc,
+                        kb: lo,
+                        kc: hi - lo,
                         c: &mut c[mb * ldc + (p - panels.start) * NR..],
                         ldc,
-                        bias: (kb == 0).then(|| &self.bias[p * NR..(p + 1) * NR]),
+                        bias: (lo == depth.start).then(|| &self.bias[p * NR..(p + 1) * NR]),
                     };
                     match &self.panels {
-                        Panels::F32(w) => tile.run(&w[offset..offset + kc * NR], simd),
-                        Panels::Bf16(w) => tile.run(&w[offset..offset + kc * NR], simd),
+                        Panels::F32(w) => tile.run(&w[offset..offset + (hi - lo) * NR], simd),
+                        Panels::Bf16(w) => tile.run(&w[offset..offset + (hi - lo) * NR], simd),
                     }
                 }
             }

@@ -128,3 +128,35 @@ fn bf16_rounds_to_nearest_even() {
     assert_eq!(from_bf16(to_bf16(1.0 + 3.0 / 256.0)), 1.0 + 4.0 / 256.0);
     assert!(from_bf16(to_bf16(f32::NAN)).is_nan());
 }
+
+/// Over a depth that cuts K blocks in the middle, the product equals the full one whose `A` is
+/// zero outside it, bit for bit (each output is still summed in order of K), on one thread and
+/// split between two.
+#[test]
+fn a_depth_range_gives_the_full_products_bits_when_a_is_zero_outside_it() {
+    let mut rng = Rng::new(3);
+    // 48 × 330 × 70 multiply-adds: past PARALLEL_MIN_MACS, so two threads split the panels.
+    let (m, k, n) = (48, 700, 70);
+    let depth = 200..530; // starts inside the first block, ends inside the third
+    let mut a = rng.normal_vec(m * k);
+    for row in a.chunks_exact_mut(k) {
+        row[..depth.start].fill(0.0);
+        row[depth.end..].fill(0.0);
+    }
+    let rows: Vec<usize> = (0..m).map(|r| r * k).collect();
+    let w = rng.normal_vec(k * n);
+    let b = rng.normal_vec(n);
+    let packed = PackedMatrix::new(&w, &b, k, n, WeightPrecision::F32);
+    let mut want = vec![0f32; m * n];
+    packed.matmul(&a, &rows, &mut want);
+    for threads in [1, 2] {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        let mut got = vec![0f32; m * n];
+        pool.install(|| packed.matmul_over(&a, &rows, depth.clone(), &mut got));
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&got), bits(&want), "{threads} thread(s)");
+    }
+}

@@ -159,28 +159,17 @@ impl ResidualBlock {
     }
 
     /// Multiply-adds per sample at sequence length `l`, and bytes of weights a frozen forward reads.
-    fn cost(&self, l: usize) -> (usize, usize) {
-        let convs = [
-            Some(self.block1.conv()),
-            Some(self.block2.conv()),
-            self.residual.as_ref(),
-        ];
-        let macs = convs
-            .iter()
-            .flatten()
-            .map(|c| c.macs_per_position() * l)
-            .sum::<usize>()
-            + self.emb_proj.weight().elem_count();
-        let emb = self.emb_packed.as_ref().map_or(0, |c| c.packed_bytes());
-        (
-            macs,
-            convs
-                .iter()
-                .flatten()
-                .map(|c| c.packed_bytes())
-                .sum::<usize>()
-                + emb,
-        )
+    fn cost(&self, l: usize) -> Result<(usize, usize)> {
+        let mut total = (
+            self.emb_proj.weight().elem_count(),
+            self.emb_packed.as_ref().map_or(0, |c| c.packed_bytes()),
+        );
+        let convs = [Some(self.block1.conv()), Some(self.block2.conv())];
+        for conv in convs.into_iter().chain([self.residual.as_ref()]).flatten() {
+            let (macs, bytes) = conv.cost(l, 1)?;
+            total = (total.0 + macs, total.1 + bytes);
+        }
+        Ok(total)
     }
 }
 
@@ -396,36 +385,36 @@ impl TemporalUnet {
 
     /// Per forward of one sample over a `horizon`-long plan: multiply-adds in convolutions and
     /// the blocks' embedding projections (the rest is negligible), and bytes of weights a frozen
-    /// forward streams whatever the batch (0 for the convolutions of an unfrozen network).
-    pub fn cost_per_sample(&self, horizon: usize) -> (usize, usize) {
+    /// forward streams whatever the batch (0 for the convolutions of an unfrozen network). Both
+    /// count only the taps that meet the input (`Conv::cost`): the others are not computed.
+    pub fn cost_per_sample(&self, horizon: usize) -> Result<(usize, usize)> {
         let (mut macs, mut bytes) = (0, 0);
         let mut add = |(m, b): (usize, usize)| {
             macs += m;
             bytes += b;
         };
-        let conv = |c: &Conv, l: usize| (c.macs_per_position() * l, c.packed_bytes());
         let mut l = horizon;
         for level in &self.downs {
-            add(level.res1.cost(l));
-            add(level.res2.cost(l));
+            add(level.res1.cost(l)?);
+            add(level.res2.cost(l)?);
             if let Some(down) = &level.down {
+                add(down.cost(l, 2)?);
                 l /= 2;
-                add(conv(down, l));
             }
         }
-        add(self.mid1.cost(l));
-        add(self.mid2.cost(l));
+        add(self.mid1.cost(l)?);
+        add(self.mid2.cost(l)?);
         for level in &self.ups {
-            add(level.res1.cost(l));
-            add(level.res2.cost(l));
+            add(level.res1.cost(l)?);
+            add(level.res2.cost(l)?);
             if let Some(up) = &level.up {
                 l *= 2;
-                add(conv(up, l));
+                add(up.cost(l, 1)?);
             }
         }
-        add(conv(self.final_block.conv(), l));
-        add(conv(&self.final_conv, l));
-        (macs, bytes)
+        add(self.final_block.conv().cost(l, 1)?);
+        add(self.final_conv.cost(l, 1)?);
+        Ok((macs, bytes))
     }
 }
 

@@ -60,7 +60,7 @@ fn frozen_matches(observation: ObservationInput) -> Result<()> {
             "{observation:?} {precision:?}: max error {err} (output scale {scale})"
         );
     }
-    let (macs, bytes) = unet.frozen(WeightPrecision::F32)?.cost_per_sample(8);
+    let (macs, bytes) = unet.frozen(WeightPrecision::F32)?.cost_per_sample(8)?;
     assert!(
         macs > 0 && bytes > 4 * store.count(&[""]) / 2,
         "{macs} {bytes}"
