@@ -174,7 +174,7 @@ fn run_shards(
 
 /// A pool of `n` threads that lives as long as the process: fresh threads every step would each
 /// start with an empty allocator heap, and a step's buffers are faulted in again.
-fn workers(n: usize) -> anyhow::Result<&'static rayon::ThreadPool> {
+pub(super) fn workers(n: usize) -> anyhow::Result<&'static rayon::ThreadPool> {
     static POOLS: std::sync::Mutex<Vec<(usize, &'static rayon::ThreadPool)>> =
         std::sync::Mutex::new(Vec::new());
     let mut pools = POOLS

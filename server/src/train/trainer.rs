@@ -12,7 +12,7 @@ use super::latents::encode_episodes;
 use super::progress::Progress;
 use super::snapshot::{CheckpointMeta, keep_checkpoint, load_resume, save_all, training_dir};
 pub use super::step::StepLosses;
-use super::step::{optimisers, train_step, update_ema};
+use super::step::{optimisers, train_step, update_ema, workers};
 use crate::policy::ModelConfig;
 use crate::policy::checkpoint;
 use crate::policy::encoders::efficientnet;
@@ -174,7 +174,7 @@ fn prepare_data(
         );
     }
     let (instructions, index) = distinct_instructions(ds, &chosen);
-    let table = instruction_table(encoder, &instructions)?;
+    let table = instruction_table(encoder, &instructions, tcfg.threads)?;
     if model_cfg.skill_predictor.standardise_language {
         table
             .language_spread()?
@@ -321,14 +321,20 @@ fn distinct_instructions<'a>(
     (instructions, index)
 }
 
+/// Every instruction's token embeddings, encoded one by one as `serve` encodes them (the same
+/// bits), on the training threads: with thousands of phrasings this was most of a short run.
 fn instruction_table(
     encoder: &LanguageEncoder,
     instructions: &[String],
+    threads: usize,
 ) -> anyhow::Result<InstructionTable> {
-    let embs = instructions
-        .iter()
-        .map(|s| encoder.encode(s))
-        .collect::<anyhow::Result<Vec<_>>>()?;
+    use rayon::prelude::*;
+    let embs = workers(threads)?.install(|| {
+        instructions
+            .par_iter()
+            .map(|s| encoder.encode(s))
+            .collect::<anyhow::Result<Vec<_>>>()
+    })?;
     let l = embs
         .iter()
         .map(|e| e.tokens.dim(0))
