@@ -304,21 +304,80 @@ mod tests {
     use crate::policy::params::ParamStore;
     use candle_core::Device;
 
-    /// Restricted to the taps that meet the input, the training convolution still computes the
-    /// full one (its frozen twin reads every tap), at lengths where taps drop out and where none do.
+    /// Every tap, by loops in f64: `y[b, t, o] = bias[o] + Σ_j Σ_c x[b, t·stride + j − pad.0, c] · w[j, c, o]`.
+    fn every_tap(conv: &Conv, x: &Tensor, stride: usize) -> Result<Vec<f32>> {
+        let (b, l, c_in) = x.dims3()?;
+        let (k, _, c_out) = conv.weight.dims3()?;
+        let (x, w) = (
+            x.flatten_all()?.to_vec1::<f32>()?,
+            conv.weight.flatten_all()?.to_vec1::<f32>()?,
+        );
+        let bias = conv.bias.to_vec1::<f32>()?;
+        let l_out = (l + conv.pad.0 + conv.pad.1 - k) / stride + 1;
+        let mut y = Vec::with_capacity(b * l_out * c_out);
+        for (bi, t, o) in
+            (0..b).flat_map(|bi| (0..l_out).flat_map(move |t| (0..c_out).map(move |o| (bi, t, o))))
+        {
+            let mut acc = bias[o] as f64;
+            for j in 0..k {
+                let Some(i) = (t * stride + j).checked_sub(conv.pad.0).filter(|&i| i < l) else {
+                    continue; // padding
+                };
+                for c in 0..c_in {
+                    acc += x[(bi * l + i) * c_in + c] as f64 * w[(j * c_in + c) * c_out + o] as f64;
+                }
+            }
+            y.push(acc as f32);
+        }
+        Ok(y)
+    }
+
+    /// Restricted to the taps that meet the input, the training convolution and its frozen twin
+    /// still compute the full one, at stride 1 and 2, at lengths where taps drop out and where
+    /// none do.
     #[test]
     fn live_taps_compute_the_full_convolution() -> Result<()> {
         let store = ParamStore::new(5);
-        let conv = Conv::new(6, 4, 5, (2, 2), store.var_builder())?;
-        let frozen = conv.frozen(WeightPrecision::F32)?;
+        let k5 = Conv::new(6, 4, 5, (2, 2), store.var_builder().pp("k5"))?;
+        let k3 = Conv::new(6, 4, 3, (1, 1), store.var_builder().pp("k3"))?;
         let mut rng = crate::policy::rng::Rng::new(1);
-        for (l, taps) in [(1, 1), (2, 3), (3, 5), (8, 5)] {
-            assert_eq!(conv.live_taps(l, 1)?.len(), taps, "length {l}");
+        let cases = [
+            (&k5, 1, 1, 1),
+            (&k5, 2, 1, 3),
+            (&k5, 3, 1, 5),
+            (&k5, 8, 1, 5),
+        ]
+        .into_iter()
+        .chain([(&k3, 2, 2, 2), (&k3, 4, 2, 3), (&k3, 8, 2, 3)]);
+        for (conv, l, stride, taps) in cases {
+            assert_eq!(
+                conv.live_taps(l, stride)?.len(),
+                taps,
+                "length {l} stride {stride}"
+            );
+            let frozen = conv.frozen(WeightPrecision::F32)?;
             let x = Tensor::from_vec(rng.normal_vec(2 * l * 6), (2, l, 6), &Device::Cpu)?;
-            let (want, got) = (frozen.forward(&x)?, conv.forward(&x)?);
-            assert_eq!(got.dims(), want.dims());
-            let err = (got - want)?.abs()?.max_all()?.to_scalar::<f32>()?;
-            assert!(err < 1e-5, "length {l}: max error {err}");
+            let want = every_tap(conv, &x, stride)?;
+            for (path, y) in [("training", conv), ("frozen", &frozen)].map(|(path, c)| {
+                let y = if stride == 1 {
+                    c.forward(&x)
+                } else {
+                    c.forward_stride2(&x)
+                };
+                (path, y)
+            }) {
+                let got = y?.flatten_all()?.to_vec1::<f32>()?;
+                assert_eq!(got.len(), want.len(), "{path}");
+                let err = got
+                    .iter()
+                    .zip(&want)
+                    .map(|(g, w)| (g - w).abs())
+                    .fold(0f32, f32::max);
+                assert!(
+                    err < 1e-5,
+                    "{path}, length {l} stride {stride}: max error {err}"
+                );
+            }
         }
         Ok(())
     }
