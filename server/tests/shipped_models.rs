@@ -146,14 +146,20 @@ fn bits(v: &[f32]) -> Vec<u32> {
     v.iter().map(|x| x.to_bits()).collect()
 }
 
-/// Plans and actions agree to a relative 1e-3: what different kernels' rounding may move.
-fn assert_close(name: &str, got: &RecordedModel, want: &RecordedModel) {
+/// The same skills and replans, and plans and actions bit for bit (`exact`) or to a relative
+/// 1e-3 (what different kernels' rounding may move).
+fn assert_agree(name: &str, got: &RecordedModel, want: &RecordedModel, exact: bool) {
     for (k, (g, w)) in got.steps.iter().zip(&want.steps).enumerate() {
         assert_eq!(
             (g.skill, g.replanned),
             (w.skill, w.replanned),
             "{name} step {k}"
         );
+        if exact {
+            assert_eq!(bits(&g.plan), bits(&w.plan), "{name} step {k}: plan");
+            assert_eq!(bits(&g.action), bits(&w.action), "{name} step {k}: action");
+            continue;
+        }
         for (a, b) in g
             .plan
             .iter()
@@ -206,20 +212,8 @@ fn every_shipped_checkpoint_plans_as_recorded() {
             got.weights_sha256, want.weights_sha256,
             "{name}: weights changed since the fixture was written (bless it if retrained)"
         );
-        if vector_unit == fixture.vector_unit {
-            for (k, (g, w)) in got.steps.iter().zip(&want.steps).enumerate() {
-                assert_eq!(
-                    (g.skill, g.replanned),
-                    (w.skill, w.replanned),
-                    "{name} step {k}"
-                );
-                assert_eq!(bits(&g.plan), bits(&w.plan), "{name} step {k}: plan");
-                assert_eq!(bits(&g.action), bits(&w.action), "{name} step {k}: action");
-            }
-        } else {
-            // Other kernels round differently; the plans must still agree closely.
-            assert_close(name, got, want);
-        }
+        // Bit for bit on the fixture's vector unit; other kernels round differently.
+        assert_agree(name, got, want, vector_unit == fixture.vector_unit);
     }
 }
 
@@ -227,6 +221,6 @@ fn every_shipped_checkpoint_plans_as_recorded() {
 fn the_training_path_plans_close_to_the_served_one() {
     for dir in shipped_dirs() {
         let name = dir.file_name().unwrap().to_string_lossy().into_owned();
-        assert_close(&name, &run(&dir, false), &run(&dir, true));
+        assert_agree(&name, &run(&dir, false), &run(&dir, true), false);
     }
 }

@@ -139,11 +139,7 @@ impl Conv {
     /// three do, and those layers hold most of the weights, so training skips 40% of their
     /// multiply-adds and planning 40% of the weights it streams there.
     fn live_taps(&self, l: usize, stride: usize) -> Result<Range<usize>> {
-        let padded = l + self.pad.0 + self.pad.1;
-        if l == 0 || padded < self.k {
-            candle_core::bail!("conv: kernel {} over {padded} padded positions", self.k)
-        }
-        let l_out = (padded - self.k) / stride + 1;
+        let l_out = self.out_len(l, stride)?;
         // tap j meets input t·stride + j − pad.0 ∈ [0, l) for some output t
         let meets = |j: usize| {
             (0..l_out).any(|t| {
@@ -157,11 +153,20 @@ impl Conv {
         Ok(first..last + 1)
     }
 
+    /// Output positions over an input of length `l` at `stride`.
+    fn out_len(&self, l: usize, stride: usize) -> Result<usize> {
+        let padded = l + self.pad.0 + self.pad.1;
+        if l == 0 || padded < self.k {
+            candle_core::bail!("conv: kernel {} over {padded} padded positions", self.k)
+        }
+        Ok((padded - self.k) / stride + 1)
+    }
+
     /// Multiply-adds of a forward over an input of length `l` at `stride` (the live taps only),
     /// and bytes of packed weights a frozen forward streams for it (0 before freezing).
     pub fn cost(&self, l: usize, stride: usize) -> Result<(usize, usize)> {
         let live = self.live_taps(l, stride)?.len();
-        let l_out = (l + self.pad.0 + self.pad.1 - self.k) / stride + 1;
+        let l_out = self.out_len(l, stride)?;
         let share = |total: usize| total / self.k * live;
         Ok((
             share(self.weight.elem_count()) * l_out,
@@ -305,31 +310,31 @@ mod tests {
     use candle_core::Device;
 
     /// Every tap, by loops in f64: `y[b, t, o] = bias[o] + Σ_j Σ_c x[b, t·stride + j − pad.0, c] · w[j, c, o]`.
-    fn every_tap(conv: &Conv, x: &Tensor, stride: usize) -> Result<Vec<f32>> {
+    fn every_tap(conv: &Conv, x: &Tensor, stride: usize) -> Result<Tensor> {
         let (b, l, c_in) = x.dims3()?;
         let (k, _, c_out) = conv.weight.dims3()?;
-        let (x, w) = (
-            x.flatten_all()?.to_vec1::<f32>()?,
-            conv.weight.flatten_all()?.to_vec1::<f32>()?,
-        );
+        let x_all = x.flatten_all()?.to_vec1::<f32>()?;
+        let w = conv.weight.flatten_all()?.to_vec1::<f32>()?;
         let bias = conv.bias.to_vec1::<f32>()?;
-        let l_out = (l + conv.pad.0 + conv.pad.1 - k) / stride + 1;
+        let l_out = conv.out_len(l, stride)?;
         let mut y = Vec::with_capacity(b * l_out * c_out);
-        for (bi, t, o) in
-            (0..b).flat_map(|bi| (0..l_out).flat_map(move |t| (0..c_out).map(move |o| (bi, t, o))))
-        {
-            let mut acc = bias[o] as f64;
-            for j in 0..k {
-                let Some(i) = (t * stride + j).checked_sub(conv.pad.0).filter(|&i| i < l) else {
-                    continue; // padding
-                };
-                for c in 0..c_in {
-                    acc += x[(bi * l + i) * c_in + c] as f64 * w[(j * c_in + c) * c_out + o] as f64;
+        for (bi, t) in (0..b).flat_map(|bi| (0..l_out).map(move |t| (bi, t))) {
+            for (o, &bias) in bias.iter().enumerate() {
+                let mut acc = bias as f64;
+                for j in 0..k {
+                    let Some(i) = (t * stride + j).checked_sub(conv.pad.0).filter(|&i| i < l)
+                    else {
+                        continue; // padding
+                    };
+                    for c in 0..c_in {
+                        acc += x_all[(bi * l + i) * c_in + c] as f64
+                            * w[(j * c_in + c) * c_out + o] as f64;
+                    }
                 }
+                y.push(acc as f32);
             }
-            y.push(acc as f32);
         }
-        Ok(y)
+        Tensor::from_vec(y, (b, l_out, c_out), x.device())
     }
 
     /// Restricted to the taps that meet the input, the training convolution and its frozen twin
@@ -358,21 +363,13 @@ mod tests {
             let frozen = conv.frozen(WeightPrecision::F32)?;
             let x = Tensor::from_vec(rng.normal_vec(2 * l * 6), (2, l, 6), &Device::Cpu)?;
             let want = every_tap(conv, &x, stride)?;
-            for (path, y) in [("training", conv), ("frozen", &frozen)].map(|(path, c)| {
-                let y = if stride == 1 {
-                    c.forward(&x)
-                } else {
-                    c.forward_stride2(&x)
+            for (path, c) in [("training", conv), ("frozen", &frozen)] {
+                let got = match stride {
+                    1 => c.forward(&x)?,
+                    _ => c.forward_stride2(&x)?,
                 };
-                (path, y)
-            }) {
-                let got = y?.flatten_all()?.to_vec1::<f32>()?;
-                assert_eq!(got.len(), want.len(), "{path}");
-                let err = got
-                    .iter()
-                    .zip(&want)
-                    .map(|(g, w)| (g - w).abs())
-                    .fold(0f32, f32::max);
+                assert_eq!(got.dims(), want.dims(), "{path}");
+                let err = (got - &want)?.abs()?.max_all()?.to_scalar::<f32>()?;
                 assert!(
                     err < 1e-5,
                     "{path}, length {l} stride {stride}: max error {err}"

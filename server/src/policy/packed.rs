@@ -245,16 +245,18 @@ impl Weight for u16 {
     }
 }
 
-/// One `≤ MR × NR` block of C, accumulated over one K block.
+/// One `≤ MR × NR` block of C, accumulated over one K block (or the part of it in the depth range).
 struct Tile<'a> {
     a: &'a [f32],
     rows: &'a [usize],
+    /// The first column of A (row of W) this tile reads, and how many it reads.
     kb: usize,
     kc: usize,
     /// C from this tile's top-left corner, row stride `ldc`.
     c: &'a mut [f32],
     ldc: usize,
-    /// `Some(bias)` on the first K block (C starts at the bias), `None` after (C accumulates).
+    /// `Some(bias)` on the depth range's first block (C starts at the bias), `None` after (C
+    /// accumulates).
     bias: Option<&'a [f32]>,
 }
 
