@@ -1,7 +1,7 @@
 //! Pre-packed matrix multiply for inference: `C (M, N) = A (M, K) · W (K, N) + bias`, with the
 //! weights packed once, at load time, into exactly the order the kernel reads them.
 //!
-//! Why not candle's matmul: at batch 1 (M = 16 rows per convolution) planning is bound by
+//! Why not candle's matmul: at batch 1 (M = 2–16 rows per convolution) planning is bound by
 //! streaming the weights from memory, and a general GEMM repacks `W` on every call (a second pass
 //! over 239 MB per U-Net forward for the paper network). Here `W` is read once per call, linearly,
 //! in f32 or bf16, and rows of `A` are addressed by offset, so a convolution's im2col matrix is
@@ -10,7 +10,7 @@
 //! Blocking (BLIS-style, sized for a 48 KB L1 and 2 MB L2): `K` in blocks of [`KC`], `N` in
 //! panels of [`NR`] columns, `M` in tiles of [`MR`] rows; the packed layout is
 //! `[k block][panel][k in block][NR]`. The AVX-512 tile keeps `MR × NR` accumulators in 16
-//! registers; the AVX2 + FMA tile does the same arithmetic as half panels × 6-row groups (bit for
+//! registers; the AVX2 + FMA tile does the same arithmetic as half panels × 4-row groups (bit for
 //! bit the AVX-512 result); other CPUs run the same blocking with portable loops.
 
 use super::inference_ops::Simd;
@@ -193,8 +193,46 @@ impl PackedMatrix {
         simd: Simd,
     ) {
         let m = row_starts.len();
-        let np = self.n.div_ceil(NR);
         let ldc = panels.len() * NR;
+        let blocks = self.blocks(&depth, &panels);
+        // Every tile re-reads the block from L1 after the first brought it from memory; while
+        // they do, the next block is prefetched into L2, a slice per pass, so the memory stream
+        // does not stop between blocks (at batch 1 the re-reads take as long as the stream).
+        let block_passes: usize = (0..m).step_by(MR).map(|mb| passes(m - mb, simd)).sum();
+        for (i, block) in blocks.iter().enumerate() {
+            let next = blocks.get(i + 1).map_or(Prefetch::NONE, |b| Prefetch {
+                start: self.block_start(b),
+                bytes: b.rows.len() * NR * self.weight_bytes(),
+                passes: block_passes,
+            });
+            let mut pass = 0;
+            for mb in (0..m).step_by(MR) {
+                let tile = Tile {
+                    a,
+                    rows: &row_starts[mb..(mb + MR).min(m)],
+                    kb: block.rows.start,
+                    kc: block.rows.len(),
+                    c: &mut c[mb * ldc + (block.panel - panels.start) * NR..],
+                    ldc,
+                    bias: (block.rows.start == depth.start)
+                        .then(|| &self.bias[block.panel * NR..(block.panel + 1) * NR]),
+                    next,
+                    pass,
+                };
+                pass += passes(tile.rows.len(), simd);
+                let len = block.rows.len() * NR;
+                match &self.panels {
+                    Panels::F32(w) => tile.run(&w[block.offset..block.offset + len], simd),
+                    Panels::Bf16(w) => tile.run(&w[block.offset..block.offset + len], simd),
+                }
+            }
+        }
+    }
+
+    /// The blocks of W the product over `depth` and `panels` reads, in the order it reads them.
+    fn blocks(&self, depth: &Range<usize>, panels: &Range<usize>) -> Vec<Block> {
+        let np = self.n.div_ceil(NR);
+        let mut blocks = Vec::new();
         for kb in (0..self.k).step_by(KC) {
             let kc = KC.min(self.k - kb);
             // This block's share of `depth`: a contiguous run of its rows.
@@ -202,26 +240,78 @@ impl PackedMatrix {
             if lo >= hi {
                 continue;
             }
-            for p in panels.clone() {
+            for panel in panels.clone() {
                 // The packed layout is [k block][panel][k in block][NR]; earlier blocks are full.
-                let offset = kb * np * NR + p * kc * NR + (lo - kb) * NR;
-                for mb in (0..m).step_by(MR) {
-                    let tile = Tile {
-                        a,
-                        rows: &row_starts[mb..(mb + MR).min(m)],
-                        kb: lo,
-                        kc: hi - lo,
-                        c: &mut c[mb * ldc + (p - panels.start) * NR..],
-                        ldc,
-                        bias: (lo == depth.start).then(|| &self.bias[p * NR..(p + 1) * NR]),
-                    };
-                    match &self.panels {
-                        Panels::F32(w) => tile.run(&w[offset..offset + (hi - lo) * NR], simd),
-                        Panels::Bf16(w) => tile.run(&w[offset..offset + (hi - lo) * NR], simd),
-                    }
-                }
+                let offset = kb * np * NR + panel * kc * NR + (lo - kb) * NR;
+                blocks.push(Block {
+                    panel,
+                    rows: lo..hi,
+                    offset,
+                });
             }
         }
+        blocks
+    }
+
+    fn weight_bytes(&self) -> usize {
+        match &self.panels {
+            Panels::F32(_) => 4,
+            Panels::Bf16(_) => 2,
+        }
+    }
+
+    /// Where a block's packed weights begin (an address to prefetch, never read through).
+    fn block_start(&self, b: &Block) -> *const i8 {
+        match &self.panels {
+            Panels::F32(w) => w[b.offset..].as_ptr() as *const i8,
+            Panels::Bf16(w) => w[b.offset..].as_ptr() as *const i8,
+        }
+    }
+}
+
+/// One panel's rows of W within one K block.
+struct Block {
+    panel: usize,
+    /// Rows of W (columns of A).
+    rows: Range<usize>,
+    /// Where they begin in the packed weights.
+    offset: usize,
+}
+
+/// How many passes over a block's weights a tile of `rows` rows makes: the AVX2 kernel runs
+/// half panels × groups of up to `avx2::ROWS` rows, the others the whole tile at once.
+fn passes(rows: usize, simd: Simd) -> usize {
+    match simd {
+        #[cfg(target_arch = "x86_64")]
+        Simd::Avx2 => 2 * rows.div_ceil(avx2::ROWS),
+        _ => 1,
+    }
+}
+
+/// The block after the current one, to be brought into L2 while this one is computed: pass `q`
+/// of `passes` asks for its `q`-th slice of `bytes` at `start`. Addresses only: a prefetch never
+/// faults and is never dereferenced.
+#[derive(Clone, Copy)]
+struct Prefetch {
+    start: *const i8,
+    bytes: usize,
+    passes: usize,
+}
+
+impl Prefetch {
+    const NONE: Prefetch = Prefetch {
+        start: std::ptr::null(),
+        bytes: 0,
+        passes: 1,
+    };
+
+    /// The byte range pass `q` prefetches.
+    fn slice(&self, q: usize) -> (*const i8, usize) {
+        let (lo, hi) = (
+            self.bytes * q / self.passes,
+            self.bytes * (q + 1) / self.passes,
+        );
+        (self.start.wrapping_add(lo), hi.saturating_sub(lo))
     }
 }
 
@@ -258,6 +348,9 @@ struct Tile<'a> {
     /// `Some(bias)` on the depth range's first block (C starts at the bias), `None` after (C
     /// accumulates).
     bias: Option<&'a [f32]>,
+    /// The next block, and this tile's first pass over the current one.
+    next: Prefetch,
+    pass: usize,
 }
 
 impl Tile<'_> {
@@ -291,20 +384,21 @@ impl Tile<'_> {
             },
             #[cfg(target_arch = "x86_64")]
             Simd::Avx2 => {
-                // 16 ymm registers hold 6 rows × 16 columns: the tile runs as half panels
-                // × row groups of up to 6.
-                for r0 in (0..self.rows.len()).step_by(avx2::ROWS) {
+                // 16 ymm registers hold 4 rows × 16 columns: the tile runs as half panels
+                // × row groups of up to `avx2::ROWS`.
+                for (group, r0) in (0..self.rows.len()).step_by(avx2::ROWS).enumerate() {
                     for half in 0..2 {
+                        let next = self.next.slice(self.pass + 2 * group + half);
                         // SAFETY: the CPU has AVX2 and FMA (`Simd::detect`); the contract is
                         // asserted above and in `matmul`, and `r0 + R ≤ rows.len()`.
                         unsafe {
                             match (self.rows.len() - r0).min(avx2::ROWS) {
-                                6 => avx2::half_tile::<6, W>(&mut self, w, r0, half),
-                                5 => avx2::half_tile::<5, W>(&mut self, w, r0, half),
-                                4 => avx2::half_tile::<4, W>(&mut self, w, r0, half),
-                                3 => avx2::half_tile::<3, W>(&mut self, w, r0, half),
-                                2 => avx2::half_tile::<2, W>(&mut self, w, r0, half),
-                                _ => avx2::half_tile::<1, W>(&mut self, w, r0, half),
+                                6 => avx2::half_tile::<6, W>(&mut self, w, r0, half, next),
+                                5 => avx2::half_tile::<5, W>(&mut self, w, r0, half, next),
+                                4 => avx2::half_tile::<4, W>(&mut self, w, r0, half, next),
+                                3 => avx2::half_tile::<3, W>(&mut self, w, r0, half, next),
+                                2 => avx2::half_tile::<2, W>(&mut self, w, r0, half, next),
+                                _ => avx2::half_tile::<1, W>(&mut self, w, r0, half, next),
                             }
                         }
                     }

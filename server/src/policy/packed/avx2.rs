@@ -4,8 +4,11 @@
 use super::{NR, Tile, Weight};
 use std::arch::x86_64::*;
 
-/// Rows per register group: 2 accumulators per row + 2 weights + 1 broadcast ≤ 16 registers.
-pub(super) const ROWS: usize = 6;
+/// Rows per register group: 2 accumulators per row, 2 weights and the rows' broadcasts, which
+/// the compiler hoists to the top of the K step — 4 × 2 + 2 + 4 = 14 of the 16 ymm registers.
+/// At 6 rows (20 wanted) accumulators spilled to the stack every step: `stream_rates` measured
+/// 6 → 4 rows at 13.5–14.5 → 14.8–16.7 GB/s for 8 rows and 0.5 → 1.0–1.2 for 256 (docs/speed.md).
+pub(super) const ROWS: usize = 4;
 const PREFETCH: usize = 32;
 
 /// Loads 8 weights as f32 (bf16 widens by a 16-bit shift, which is exact).
@@ -25,7 +28,8 @@ unsafe fn load8<W: Weight>(p: *const W) -> __m256 {
     }
 }
 
-/// Rows `r0 .. r0 + R` × columns `16·half .. 16·half + 16` of the tile in 2·R registers.
+/// Rows `r0 .. r0 + R` × columns `16·half .. 16·half + 16` of the tile in 2·R registers; the
+/// `next` bytes (the next block's share for this pass) are prefetched into L2 on the way.
 ///
 /// # Safety
 /// The CPU has AVX2 and FMA; `r0 + R ≤ t.rows.len()`, `half < 2`; otherwise the AVX-512
@@ -36,6 +40,7 @@ pub(super) unsafe fn half_tile<const R: usize, W: Weight>(
     w: &[W],
     r0: usize,
     half: usize,
+    next: (*const i8, usize),
 ) {
     // SAFETY: every pointer below stays inside A, C, the bias or W by the contract above;
     // the prefetches use `wrapping_add` and never dereference.
@@ -56,7 +61,17 @@ pub(super) unsafe fn half_tile<const R: usize, W: Weight>(
             *row = t.a.as_ptr().add(t.rows[r0 + r] + t.kb);
         }
         let wp = w.as_ptr();
+        // The next block's lines, spread evenly over this pass: `due` gains `lines` per K row
+        // and pays `kc` per line asked for (no division in the loop).
+        let (mut next, lines) = (next.0, next.1.div_ceil(64));
+        let mut due = 0;
         for kk in 0..t.kc {
+            due += lines;
+            while due >= t.kc {
+                _mm_prefetch::<_MM_HINT_T1>(next);
+                next = next.wrapping_add(64);
+                due -= t.kc;
+            }
             // The first pass over a panel brings its weights from DRAM: ask ahead.
             let ahead = wp.wrapping_add((kk + PREFETCH) * NR) as *const i8;
             _mm_prefetch::<_MM_HINT_T0>(ahead);

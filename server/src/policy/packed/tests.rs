@@ -67,6 +67,8 @@ fn tiles_with(simd: Simd) -> Vec<f32> {
             c: &mut c,
             ldc: NR,
             bias: (kb == 0).then(|| &packed.bias[..NR]),
+            next: Prefetch::NONE,
+            pass: 0,
         };
         tile.run(&panels[offset..offset + kc * NR], simd);
         offset += kc * NR;
@@ -158,5 +160,56 @@ fn a_depth_range_gives_the_full_products_bits_when_a_is_zero_outside_it() {
         pool.install(|| packed.matmul_over(&a, &rows, depth.clone(), &mut got));
         let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
         assert_eq!(bits(&got), bits(&want), "{threads} thread(s)");
+    }
+}
+
+/// Not a check: the kernel's rates on the paper U-Net's product shapes (batch 1 with guidance:
+/// M = 2–16 rows; M = 256 at batch 16), weights cycled through 256 MB so they stream from memory.
+/// `cargo test --release --lib stream_rates -- --ignored --nocapture`
+#[test]
+#[ignore]
+fn stream_rates() {
+    let mut rng = Rng::new(1);
+    for (m, k, n) in [
+        (2, 3072, 1024),
+        (4, 3072, 1024),
+        (8, 2560, 512),
+        (16, 640, 128),
+        (256, 640, 128),
+    ] {
+        let count = (256 << 20) / (k * n * 4) + 1;
+        let mats: Vec<PackedMatrix> = (0..count)
+            .map(|_| {
+                PackedMatrix::new(
+                    &rng.normal_vec(k * n),
+                    &vec![0.0; n],
+                    k,
+                    n,
+                    WeightPrecision::F32,
+                )
+            })
+            .collect();
+        let a = rng.normal_vec(m * k);
+        let rows: Vec<usize> = (0..m).map(|r| r * k).collect();
+        let mut out = vec![0f32; m * n];
+        for threads in [1, 2] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let best = (0..5)
+                .map(|_| {
+                    let t = std::time::Instant::now();
+                    pool.install(|| mats.iter().for_each(|w| w.matmul(&a, &rows, &mut out)));
+                    t.elapsed().as_secs_f64()
+                })
+                .fold(f64::MAX, f64::min);
+            let (bytes, flop) = ((count * k * n * 4) as f64, (2 * count * m * k * n) as f64);
+            println!(
+                "M {m:3} K {k:5} N {n:5}, {threads} thread(s): {:5.1} GB/s, {:5.1} GFLOP/s",
+                bytes / best / 1e9,
+                flop / best / 1e9
+            );
+        }
     }
 }
