@@ -4,10 +4,10 @@
 use super::{NR, Tile, Weight};
 use std::arch::x86_64::*;
 
-/// Rows per register group: 2 accumulators per row, 2 weights and the rows' broadcasts, which
-/// the compiler hoists to the top of the K step — 4 × 2 + 2 + 4 = 14 of the 16 ymm registers.
-/// At 6 rows (20 wanted) accumulators spilled to the stack every step: `stream_rates` measured
-/// 6 → 4 rows at 13.5–14.5 → 14.8–16.7 GB/s for 8 rows and 0.5 → 1.0–1.2 for 256 (docs/speed.md).
+/// Rows per register group: 2 accumulators per row, 2 weights and a broadcast; at 4 rows that is
+/// 11 of the 16 ymm registers with room for the compiler to hoist all four broadcasts. At 6 rows
+/// (with the next block's prefetch in the K step) it hoisted six and reloaded accumulators from
+/// the stack every step: `stream_rates` read 8 rows at 13.5–14.5 GB/s there, 14.8–16.7 at 4.
 pub(super) const ROWS: usize = 4;
 const PREFETCH: usize = 32;
 
