@@ -163,6 +163,30 @@ fn a_depth_range_gives_the_full_products_bits_when_a_is_zero_outside_it() {
     }
 }
 
+#[test]
+fn the_passes_prefetch_the_next_block_once_in_order() {
+    let start = 4096 as *const i8;
+    for (bytes, passes) in [(32768, 2), (32768, 6), (12288, 7), (100, 3), (64, 200)] {
+        let next = Prefetch {
+            start,
+            bytes,
+            passes,
+        };
+        let mut at = 0;
+        for q in 0..passes {
+            let (p, len) = next.slice(q);
+            assert_eq!(
+                p as usize - start as usize,
+                at,
+                "pass {q} of {passes} starts where the last ended"
+            );
+            at += len;
+        }
+        assert_eq!(at, bytes, "{passes} passes cover the block");
+    }
+    assert_eq!(Prefetch::NONE.slice(0).1, 0);
+}
+
 /// Not a check: the kernel's rates on the paper U-Net's product shapes (batch 1 with guidance:
 /// M = 2–16 rows; M = 256 at batch 16), weights cycled through 256 MB so they stream from memory.
 /// `cargo test --release --lib stream_rates -- --ignored --nocapture`
