@@ -223,7 +223,25 @@ pub(super) fn skill_inputs(
 }
 
 /// Runs one step for every input (all of one observation kind). See the module docs.
+///
+/// With more than one matmul thread the step runs on a worker of rayon's pool: a product split
+/// from there hands one half to the other worker and computes the other itself, where from the
+/// caller's own thread (`serve`'s model thread, `bench`) every split product was a hand-off to
+/// the pool and back (paper network, batch 1, DDIM-10: 93 → 84 ms per replan, docs/speed.md).
+/// Same results: the kernels compute each element the same way on any thread.
 pub fn plan_step(
+    model: &SkillDiffuser,
+    sampler: Sampler,
+    inputs: Vec<StepInput>,
+) -> Result<(Vec<StepOutput>, StageTimes)> {
+    if rayon::current_num_threads() > 1 && rayon::current_thread_index().is_none() {
+        return rayon::scope(|_| plan_step_here(model, sampler, inputs));
+    }
+    plan_step_here(model, sampler, inputs)
+}
+
+/// [`plan_step`] on the calling thread.
+fn plan_step_here(
     model: &SkillDiffuser,
     sampler: Sampler,
     inputs: Vec<StepInput>,
