@@ -27,6 +27,9 @@ pub const KC: usize = 256;
 /// The smallest product (multiply-adds) worth splitting between threads: below it, handing the
 /// halves to the pool costs more than the second core saves.
 pub const PARALLEL_MIN_MACS: usize = 1 << 20;
+/// The same for a product that streams at least this many bytes of weights: at batch 1 (M = 2)
+/// the condition projections do few multiply-adds but read 0.8–1.5 MB, at one core's rate.
+pub const PARALLEL_MIN_BYTES: usize = 256 << 10;
 
 /// How packed weights are stored.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
@@ -124,9 +127,10 @@ impl PackedMatrix {
     /// exact zeros leaves the result's bits as they were.
     ///
     /// Inside a rayon pool of more than one thread (`serve --threads`, `bench --threads`), a
-    /// product of at least [`PARALLEL_MIN_MACS`] splits its panels between the threads: each
-    /// streams its own share of the weights, and every output element is computed by the same
-    /// instructions in the same order, so the result does not depend on the thread count.
+    /// product of at least [`PARALLEL_MIN_MACS`] (or [`PARALLEL_MIN_BYTES`] of weights read)
+    /// splits its panels between the threads: each streams its own share of the weights, and
+    /// every output element is computed by the same instructions in the same order, so the
+    /// result does not depend on the thread count.
     pub fn matmul_over(
         &self,
         a: &[f32],
@@ -147,7 +151,10 @@ impl PackedMatrix {
         let run = |panels: Range<usize>, c: &mut [f32]| {
             self.panels_into(a, row_starts, depth.clone(), panels, c, simd)
         };
-        if threads > 1 && m * depth.len() * n >= PARALLEL_MIN_MACS {
+        let streamed = depth.len() * np * NR * self.weight_bytes();
+        if threads > 1
+            && (m * depth.len() * n >= PARALLEL_MIN_MACS || streamed >= PARALLEL_MIN_BYTES)
+        {
             let shares: Vec<_> = (0..threads)
                 .map(|t| np * t / threads..np * (t + 1) / threads)
                 .collect();
