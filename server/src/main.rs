@@ -324,6 +324,14 @@ fn main() -> ExitCode {
         // SAFETY: set before any other thread exists (parsing the command line starts none).
         unsafe { std::env::set_var("RAYON_NUM_THREADS", threads.as_deref().unwrap_or("1")) };
     }
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        // candle runs large element-wise ops on a pool of its own (CANDLE_NUM_THREADS − 1 threads,
+        // default from RAYON_NUM_THREADS) that spins after each op; beside rayon's workers it was
+        // a third busy thread on two cores (`bench --threads 2`, paper B16: 554 → 509 ms, median
+        // of five interleaved runs; docs/speed.md). Element-wise ops give the same bits either way.
+        // SAFETY: as above, no other thread exists yet.
+        unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
+    }
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
