@@ -1,0 +1,156 @@
+//! The register tile: one block of C accumulated over one block of packed weights, on the
+//! CPU's vector unit (AVX-512F, AVX2 + FMA) or portable loops — and the prefetch of the block
+//! after it.
+
+use super::{MR, NR, Simd, from_bf16};
+#[cfg(target_arch = "x86_64")]
+use super::{avx2, avx512};
+
+/// How many passes over a block's weights a tile of `rows` rows makes: the AVX2 kernel runs
+/// half panels × groups of up to `avx2::ROWS` rows, the others the whole tile at once.
+pub(super) fn passes(rows: usize, simd: Simd) -> usize {
+    match simd {
+        #[cfg(target_arch = "x86_64")]
+        Simd::Avx2 => 2 * rows.div_ceil(avx2::ROWS),
+        _ => 1,
+    }
+}
+
+/// The block after the current one, to be brought into L2 while this one is computed: pass `q`
+/// of `passes` asks for its `q`-th slice of `bytes` at `start`. Addresses only: a prefetch never
+/// faults and is never dereferenced.
+#[derive(Clone, Copy)]
+pub(super) struct Prefetch {
+    pub(super) start: *const i8,
+    pub(super) bytes: usize,
+    pub(super) passes: usize,
+}
+
+impl Prefetch {
+    pub(super) const NONE: Prefetch = Prefetch {
+        start: std::ptr::null(),
+        bytes: 0,
+        passes: 1,
+    };
+
+    /// The byte range pass `q` prefetches.
+    pub(super) fn slice(&self, q: usize) -> (*const i8, usize) {
+        let (lo, hi) = (
+            self.bytes * q / self.passes,
+            self.bytes * (q + 1) / self.passes,
+        );
+        (self.start.wrapping_add(lo), hi.saturating_sub(lo))
+    }
+}
+
+/// A weight element the kernels read.
+pub(super) trait Weight: Copy {
+    const BF16: bool;
+    fn value(self) -> f32;
+}
+
+impl Weight for f32 {
+    const BF16: bool = false;
+    fn value(self) -> f32 {
+        self
+    }
+}
+
+impl Weight for u16 {
+    const BF16: bool = true;
+    fn value(self) -> f32 {
+        from_bf16(self)
+    }
+}
+
+/// One `≤ MR × NR` block of C, accumulated over one K block (or the part of it in the depth range).
+pub(super) struct Tile<'a> {
+    pub(super) a: &'a [f32],
+    pub(super) rows: &'a [usize],
+    /// The first column of A (row of W) this tile reads, and how many it reads.
+    pub(super) kb: usize,
+    pub(super) kc: usize,
+    /// C from this tile's top-left corner, row stride `ldc`.
+    pub(super) c: &'a mut [f32],
+    pub(super) ldc: usize,
+    /// `Some(bias)` on the depth range's first block (C starts at the bias), `None` after (C
+    /// accumulates).
+    pub(super) bias: Option<&'a [f32]>,
+    /// The next block, and this tile's first pass over the current one.
+    pub(super) next: Prefetch,
+    pub(super) pass: usize,
+}
+
+impl Tile<'_> {
+    pub(super) fn run<W: Weight>(mut self, w: &[W], simd: Simd) {
+        // What the kernel reads and writes, checked here (once per tile, not per element):
+        // `matmul` asserted that every row of A holds K values; these bound C and W.
+        assert!(
+            self.rows.len() <= MR && self.c.len() >= (self.rows.len() - 1) * self.ldc + NR,
+            "tile out of C"
+        );
+        assert!(w.len() >= self.kc * NR, "panel shorter than the K block");
+        match simd {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: the CPU has AVX-512F (`Simd::detect`); `tile`'s contract (A rows, C
+            // extent, W length) is asserted above and in `matmul`.
+            Simd::Avx512 => unsafe {
+                match self.rows.len() {
+                    12 => avx512::tile::<12, W>(&mut self, w),
+                    11 => avx512::tile::<11, W>(&mut self, w),
+                    10 => avx512::tile::<10, W>(&mut self, w),
+                    9 => avx512::tile::<9, W>(&mut self, w),
+                    8 => avx512::tile::<8, W>(&mut self, w),
+                    7 => avx512::tile::<7, W>(&mut self, w),
+                    6 => avx512::tile::<6, W>(&mut self, w),
+                    5 => avx512::tile::<5, W>(&mut self, w),
+                    4 => avx512::tile::<4, W>(&mut self, w),
+                    3 => avx512::tile::<3, W>(&mut self, w),
+                    2 => avx512::tile::<2, W>(&mut self, w),
+                    _ => avx512::tile::<1, W>(&mut self, w),
+                }
+            },
+            #[cfg(target_arch = "x86_64")]
+            Simd::Avx2 => {
+                // 16 ymm registers hold 4 rows × 16 columns: the tile runs as half panels
+                // × row groups of up to `avx2::ROWS`.
+                for (group, r0) in (0..self.rows.len()).step_by(avx2::ROWS).enumerate() {
+                    for half in 0..2 {
+                        let next = self.next.slice(self.pass + 2 * group + half);
+                        // SAFETY: the CPU has AVX2 and FMA (`Simd::detect`); the contract is
+                        // asserted above and in `matmul`, and `r0 + R ≤ rows.len()`.
+                        unsafe {
+                            match (self.rows.len() - r0).min(avx2::ROWS) {
+                                6 => avx2::half_tile::<6, W>(&mut self, w, r0, half, next),
+                                5 => avx2::half_tile::<5, W>(&mut self, w, r0, half, next),
+                                4 => avx2::half_tile::<4, W>(&mut self, w, r0, half, next),
+                                3 => avx2::half_tile::<3, W>(&mut self, w, r0, half, next),
+                                2 => avx2::half_tile::<2, W>(&mut self, w, r0, half, next),
+                                _ => avx2::half_tile::<1, W>(&mut self, w, r0, half, next),
+                            }
+                        }
+                    }
+                }
+            }
+            _ => self.portable(w),
+        }
+    }
+
+    /// The same arithmetic without intrinsics (any CPU; also the reference the tests compare to).
+    fn portable<W: Weight>(self, w: &[W]) {
+        for (r, &start) in self.rows.iter().enumerate() {
+            let a = &self.a[start + self.kb..start + self.kb + self.kc];
+            let mut acc = [0f32; NR];
+            match self.bias {
+                Some(b) => acc.copy_from_slice(b),
+                None => acc.copy_from_slice(&self.c[r * self.ldc..r * self.ldc + NR]),
+            }
+            for (kk, &x) in a.iter().enumerate() {
+                for (j, acc) in acc.iter_mut().enumerate() {
+                    *acc += x * w[kk * NR + j].value();
+                }
+            }
+            self.c[r * self.ldc..r * self.ldc + NR].copy_from_slice(&acc);
+        }
+    }
+}
