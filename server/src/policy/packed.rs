@@ -202,13 +202,13 @@ impl PackedMatrix {
     ) {
         let m = row_starts.len();
         let ldc = panels.len() * NR;
-        let blocks = self.blocks(&depth, &panels);
+        let mut blocks = self.blocks(&depth, &panels).peekable();
         // Every tile re-reads the block from L1 after the first brought it from memory; while
         // they do, the next block is prefetched into L2, a slice per pass, so the memory stream
         // does not stop between blocks (at batch 1 the re-reads take as long as the stream).
         let block_passes: usize = (0..m).step_by(MR).map(|mb| passes(m - mb, simd)).sum();
-        for (i, block) in blocks.iter().enumerate() {
-            let next = blocks.get(i + 1).map_or(Prefetch::NONE, |b| Prefetch {
+        while let Some(block) = blocks.next() {
+            let next = blocks.peek().map_or(Prefetch::NONE, |b| Prefetch {
                 start: self.block_start(b),
                 bytes: b.rows.len() * NR * self.weight_bytes(),
                 passes: block_passes,
@@ -238,27 +238,24 @@ impl PackedMatrix {
     }
 
     /// The blocks of W the product over `depth` and `panels` reads, in the order it reads them.
-    fn blocks(&self, depth: &Range<usize>, panels: &Range<usize>) -> Vec<Block> {
+    fn blocks<'s>(
+        &'s self,
+        depth: &'s Range<usize>,
+        panels: &'s Range<usize>,
+    ) -> impl Iterator<Item = Block> + 's {
         let np = self.n.div_ceil(NR);
-        let mut blocks = Vec::new();
-        for kb in (0..self.k).step_by(KC) {
+        (0..self.k).step_by(KC).flat_map(move |kb| {
             let kc = KC.min(self.k - kb);
-            // This block's share of `depth`: a contiguous run of its rows.
+            // This block's share of `depth`: a contiguous run of its rows (maybe none).
             let (lo, hi) = (kb.max(depth.start), (kb + kc).min(depth.end));
-            if lo >= hi {
-                continue;
-            }
-            for panel in panels.clone() {
-                // The packed layout is [k block][panel][k in block][NR]; earlier blocks are full.
-                let offset = kb * np * NR + panel * kc * NR + (lo - kb) * NR;
-                blocks.push(Block {
-                    panel,
-                    rows: lo..hi,
-                    offset,
-                });
-            }
-        }
-        blocks
+            let panels = if lo < hi { panels.clone() } else { 0..0 };
+            // The packed layout is [k block][panel][k in block][NR]; earlier blocks are full.
+            panels.map(move |panel| Block {
+                panel,
+                rows: lo..hi,
+                offset: kb * np * NR + panel * kc * NR + (lo - kb) * NR,
+            })
+        })
     }
 
     fn weight_bytes(&self) -> usize {

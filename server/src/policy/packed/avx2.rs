@@ -7,7 +7,8 @@ use std::arch::x86_64::*;
 /// Rows per register group: 2 accumulators per row, 2 weights and a broadcast; at 4 rows that is
 /// 11 of the 16 ymm registers with room for the compiler to hoist all four broadcasts. At 6 rows
 /// (with the next block's prefetch in the K step) it hoisted six and reloaded accumulators from
-/// the stack every step: `stream_rates` read 8 rows at 13.5–14.5 GB/s there, 14.8–16.7 at 4.
+/// the stack every step (the kernel-rate test, built at 6 and at 4 rows: 8 rows streamed at
+/// 13.5–14.5 GB/s and 14.8–16.7; 256 rows 0.5 and 1.0–1.2).
 pub(super) const ROWS: usize = 4;
 const PREFETCH: usize = 32;
 

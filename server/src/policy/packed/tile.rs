@@ -6,6 +6,10 @@ use super::{MR, NR, Simd, from_bf16};
 #[cfg(target_arch = "x86_64")]
 use super::{avx2, avx512};
 
+// `Tile::run` dispatches AVX2 groups of 1 ..= 4 rows.
+#[cfg(target_arch = "x86_64")]
+const _: () = assert!(avx2::ROWS == 4, "dispatch a half_tile for every group size");
+
 /// How many passes over a block's weights a tile of `rows` rows makes: the AVX2 kernel runs
 /// half panels × groups of up to `avx2::ROWS` rows, the others the whole tile at once.
 pub(super) fn passes(rows: usize, simd: Simd) -> usize {
@@ -76,7 +80,8 @@ pub(super) struct Tile<'a> {
     /// `Some(bias)` on the depth range's first block (C starts at the bias), `None` after (C
     /// accumulates).
     pub(super) bias: Option<&'a [f32]>,
-    /// The next block, and this tile's first pass over the current one.
+    /// The next block, and this tile's first pass over the current one (the AVX2 kernel
+    /// prefetches it; the AVX-512 tile and the portable loops make one pass and do not).
     pub(super) next: Prefetch,
     pub(super) pass: usize,
 }
@@ -121,8 +126,6 @@ impl Tile<'_> {
                         // asserted above and in `matmul`, and `r0 + R ≤ rows.len()`.
                         unsafe {
                             match (self.rows.len() - r0).min(avx2::ROWS) {
-                                6 => avx2::half_tile::<6, W>(&mut self, w, r0, half, next),
-                                5 => avx2::half_tile::<5, W>(&mut self, w, r0, half, next),
                                 4 => avx2::half_tile::<4, W>(&mut self, w, r0, half, next),
                                 3 => avx2::half_tile::<3, W>(&mut self, w, r0, half, next),
                                 2 => avx2::half_tile::<2, W>(&mut self, w, r0, half, next),
