@@ -17,7 +17,7 @@ use super::inference_ops::Simd;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::ops::Range;
-use tile::{Prefetch, Tile, Weight, passes};
+use tile::{Feed, Prefetch, Tile, Weight, passes};
 
 /// Columns per panel: two AVX-512 registers.
 pub const NR: usize = 32;
@@ -25,6 +25,10 @@ pub const NR: usize = 32;
 pub const MR: usize = 12;
 /// Depth of a K block: one `KC × NR` f32 panel block is 32 KB and stays in L1 across all tiles.
 pub const KC: usize = 256;
+/// The most rows a product has and still streams its weights with prefetches: each weight meets
+/// at most 16 rows, 8 FLOP per byte, near this machine's balance (two cores' 175 GFLOP/s over
+/// 28 GB/s, `bench`'s probes). Batch 1 with guidance has 2–16 rows, batch 16 has 32–256.
+pub const STREAM_MAX_ROWS: usize = 16;
 /// The smallest product (multiply-adds) worth splitting between threads: below it, handing the
 /// halves to the pool costs more than the second core saves.
 pub const PARALLEL_MIN_MACS: usize = 1 << 20;
@@ -203,9 +207,11 @@ impl PackedMatrix {
         let m = row_starts.len();
         let ldc = panels.len() * NR;
         let mut blocks = self.blocks(&depth, &panels).peekable();
-        // Every tile re-reads the block from L1 after the first brought it from memory; while
-        // they do, the next block is prefetched into L2, a slice per pass, so the memory stream
-        // does not stop between blocks (at batch 1 the re-reads take as long as the stream).
+        // With few rows, every tile re-reads the block from L1 after the first brought it from
+        // memory; while they do, the next block is prefetched into L2, a slice per pass, so the
+        // memory stream does not stop between blocks (at batch 1 the re-reads take as long as
+        // the stream). With many rows the product is bound by the multiply-adds instead.
+        let stream = m <= STREAM_MAX_ROWS;
         let block_passes: usize = (0..m).step_by(MR).map(|mb| passes(m - mb, simd)).sum();
         while let Some(block) = blocks.next() {
             let next = blocks.peek().map_or(Prefetch::NONE, |b| Prefetch {
@@ -215,19 +221,23 @@ impl PackedMatrix {
             });
             let mut pass = 0;
             for mb in (0..m).step_by(MR) {
+                let rows = &row_starts[mb..(mb + MR).min(m)];
                 let tile = Tile {
                     a,
-                    rows: &row_starts[mb..(mb + MR).min(m)],
+                    rows,
                     kb: block.rows.start,
                     kc: block.rows.len(),
                     c: &mut c[mb * ldc + (block.panel - panels.start) * NR..],
                     ldc,
                     bias: (block.rows.start == depth.start)
                         .then(|| &self.bias[block.panel * NR..(block.panel + 1) * NR]),
-                    next,
-                    pass,
+                    feed: if stream {
+                        Feed::Stream { next, pass }
+                    } else {
+                        Feed::Reuse
+                    },
                 };
-                pass += passes(tile.rows.len(), simd);
+                pass += passes(rows.len(), simd);
                 let len = block.rows.len() * NR;
                 match &self.panels {
                     Panels::F32(w) => tile.run(&w[block.offset..block.offset + len], simd),

@@ -4,12 +4,17 @@
 use super::{NR, Tile, Weight};
 use std::arch::x86_64::*;
 
-/// Rows per register group: 2 accumulators per row, 2 weights and a broadcast; at 4 rows that is
-/// 11 of the 16 ymm registers with room for the compiler to hoist all four broadcasts. At 6 rows
-/// (with the next block's prefetch in the K step) it hoisted six and reloaded accumulators from
-/// the stack every step (the kernel-rate test, built at 6 and at 4 rows: 8 rows streamed at
-/// 13.5–14.5 GB/s and 14.8–16.7; 256 rows 0.5 and 1.0–1.2).
-pub(super) const ROWS: usize = 4;
+/// Rows per register group when the product streams its weights: 2 accumulators per row, 2
+/// weights and a broadcast; at 4 rows that is 11 of the 16 ymm registers with room for the
+/// compiler to hoist all four broadcasts. At 6 rows (with the next block's prefetch in the K step)
+/// it hoisted six and reloaded accumulators from the stack every step (the kernel-rate test,
+/// built at 6 and at 4 rows: 8 rows streamed at 13.5–14.5 GB/s and 14.8–16.7; 256 rows 0.5 and
+/// 1.0–1.2).
+pub(super) const STREAM_ROWS: usize = 4;
+/// Rows per group when the block is reused from L1 by many rows: without the prefetches the
+/// K step is 2 loads, 6 broadcasts and 12 fused multiply-adds in 15 registers, no spills (the
+/// shape of candle's gemm kernel, `x2x6`).
+pub(super) const REUSE_ROWS: usize = 6;
 const PREFETCH: usize = 32;
 
 /// Loads 8 weights as f32 (bf16 widens by a 16-bit shift, which is exact).
@@ -29,14 +34,15 @@ unsafe fn load8<W: Weight>(p: *const W) -> __m256 {
     }
 }
 
-/// Rows `r0 .. r0 + R` × columns `16·half .. 16·half + 16` of the tile in 2·R registers; the
-/// `next` bytes (the next block's share for this pass) are prefetched into L2 on the way.
+/// Rows `r0 .. r0 + R` × columns `16·half .. 16·half + 16` of the tile in 2·R registers. When
+/// `STREAM`, the `next` bytes (the next block's share for this pass) are prefetched into L2 on
+/// the way, and this block's weights ahead into L1.
 ///
 /// # Safety
 /// The CPU has AVX2 and FMA; `r0 + R ≤ t.rows.len()`, `half < 2`; otherwise the AVX-512
 /// tile's contract (`Tile::run` and `PackedMatrix::matmul` assert it).
 #[target_feature(enable = "avx2,fma")]
-pub(super) unsafe fn half_tile<const R: usize, W: Weight>(
+unsafe fn half_tile<const R: usize, const STREAM: bool, W: Weight>(
     t: &mut Tile<'_>,
     w: &[W],
     r0: usize,
@@ -67,17 +73,19 @@ pub(super) unsafe fn half_tile<const R: usize, W: Weight>(
         let (mut next, lines) = (next.0, next.1.div_ceil(64));
         let mut due = 0;
         for kk in 0..t.kc {
-            due += lines;
-            while due >= t.kc {
-                _mm_prefetch::<_MM_HINT_T1>(next);
-                next = next.wrapping_add(64);
-                due -= t.kc;
-            }
-            // The first pass over a panel brings its weights from DRAM: ask ahead.
-            let ahead = wp.wrapping_add((kk + PREFETCH) * NR) as *const i8;
-            _mm_prefetch::<_MM_HINT_T0>(ahead);
-            if !W::BF16 {
-                _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(64));
+            if STREAM {
+                due += lines;
+                while due >= t.kc {
+                    _mm_prefetch::<_MM_HINT_T1>(next);
+                    next = next.wrapping_add(64);
+                    due -= t.kc;
+                }
+                // The first pass over a panel brings its weights from DRAM: ask ahead.
+                let ahead = wp.wrapping_add((kk + PREFETCH) * NR) as *const i8;
+                _mm_prefetch::<_MM_HINT_T0>(ahead);
+                if !W::BF16 {
+                    _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(64));
+                }
             }
             let w0 = load8(wp.add(kk * NR + col));
             let w1 = load8(wp.add(kk * NR + col + 8));
@@ -90,6 +98,34 @@ pub(super) unsafe fn half_tile<const R: usize, W: Weight>(
         for (r, acc) in acc.iter().enumerate() {
             _mm256_storeu_ps(c.add(r * t.ldc), acc[0]);
             _mm256_storeu_ps(c.add(r * t.ldc + 8), acc[1]);
+        }
+    }
+}
+
+/// Rows `r0 .. r0 + rows` of the tile over half panel `half`: `rows ≤ STREAM_ROWS` when
+/// streaming, `≤ REUSE_ROWS` otherwise.
+///
+/// # Safety
+/// As [`half_tile`], with `r0 + rows ≤ t.rows.len()`.
+#[target_feature(enable = "avx2,fma")]
+pub(super) unsafe fn group<const STREAM: bool, W: Weight>(
+    t: &mut Tile<'_>,
+    w: &[W],
+    r0: usize,
+    rows: usize,
+    half: usize,
+    next: (*const i8, usize),
+) {
+    // SAFETY: the caller's contract is `half_tile`'s, for the `rows` rows dispatched here.
+    unsafe {
+        match rows {
+            1 => half_tile::<1, STREAM, W>(t, w, r0, half, next),
+            2 => half_tile::<2, STREAM, W>(t, w, r0, half, next),
+            3 => half_tile::<3, STREAM, W>(t, w, r0, half, next),
+            4 => half_tile::<4, STREAM, W>(t, w, r0, half, next),
+            5 if !STREAM => half_tile::<5, false, W>(t, w, r0, half, next),
+            6 if !STREAM => half_tile::<6, false, W>(t, w, r0, half, next),
+            _ => unreachable!("a group of {rows} rows"),
         }
     }
 }

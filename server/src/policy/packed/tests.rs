@@ -45,7 +45,7 @@ fn matches_a_naive_product_on_ragged_shapes_with_overlapping_rows() {
 }
 
 /// The tiles of every kernel this CPU has, over a K that spans two blocks.
-fn tiles_with(simd: Simd) -> Vec<f32> {
+fn tiles_with(simd: Simd, feed: Feed) -> Vec<f32> {
     let mut rng = Rng::new(1);
     let (m, k, n) = (11, 300, 32);
     let a = rng.normal_vec(m * k);
@@ -67,8 +67,7 @@ fn tiles_with(simd: Simd) -> Vec<f32> {
             c: &mut c,
             ldc: NR,
             bias: (kb == 0).then(|| &packed.bias[..NR]),
-            next: Prefetch::NONE,
-            pass: 0,
+            feed,
         };
         tile.run(&panels[offset..offset + kc * NR], simd);
         offset += kc * NR;
@@ -78,21 +77,33 @@ fn tiles_with(simd: Simd) -> Vec<f32> {
 
 #[test]
 fn the_intrinsics_and_portable_tiles_agree() {
-    let portable = tiles_with(Simd::Baseline);
-    let fast = tiles_with(Simd::detect());
+    let stream = Feed::Stream {
+        next: Prefetch::NONE,
+        pass: 0,
+    };
+    let portable = tiles_with(Simd::Baseline, stream);
+    let fast = tiles_with(Simd::detect(), stream);
     let err = portable
         .iter()
         .zip(&fast)
         .map(|(p, f)| (p - f).abs())
         .fold(0f32, f32::max);
     assert!(err < 1e-3, "{err}");
+    // 11 rows: groups of 4, 4, 3 when streaming, 6 and 5 when reusing the block.
+    assert_eq!(
+        tiles_with(Simd::detect(), Feed::Reuse),
+        fast,
+        "the streaming and reusing tiles differ"
+    );
     #[cfg(target_arch = "x86_64")]
     if Simd::detect() == Simd::Avx512 && std::arch::is_x86_feature_detected!("avx2") {
-        assert_eq!(
-            tiles_with(Simd::Avx2),
-            fast,
-            "AVX2 and AVX-512 tiles differ"
-        );
+        for feed in [stream, Feed::Reuse] {
+            assert_eq!(
+                tiles_with(Simd::Avx2, feed),
+                fast,
+                "AVX2 and AVX-512 tiles differ"
+            );
+        }
     }
 }
 
@@ -236,5 +247,92 @@ fn stream_rates() {
                 flop / best / 1e9
             );
         }
+    }
+}
+
+/// One core's FMA peak now (GFLOP/s): ten independent chains of 8-wide fused multiply-adds,
+/// enough to cover the latency on two pipes.
+#[cfg(target_arch = "x86_64")]
+fn fma_peak() -> f64 {
+    use std::arch::x86_64::*;
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn chains(steps: usize) -> f32 {
+        let (b, c) = (_mm256_set1_ps(1.0), _mm256_set1_ps(1e-9));
+        let mut acc = [c; 10];
+        for _ in 0..steps {
+            for a in acc.iter_mut() {
+                *a = _mm256_fmadd_ps(*a, b, c);
+                // SAFETY: an empty asm block that only claims to change the register, so the
+                // chain is neither folded nor moved out of registers.
+                unsafe {
+                    std::arch::asm!("/* {0} */", inout(ymm_reg) * a, options(nomem, nostack))
+                };
+            }
+        }
+        let mut out = [0f32; 8];
+        // SAFETY: `out` holds 8 f32s.
+        unsafe {
+            _mm256_storeu_ps(
+                out.as_mut_ptr(),
+                acc.iter().fold(c, |s, &a| _mm256_add_ps(s, a)),
+            )
+        };
+        out[0]
+    }
+    let steps = 20_000_000;
+    let t = std::time::Instant::now();
+    // SAFETY: only called when the CPU has AVX2 and FMA.
+    std::hint::black_box(unsafe { chains(steps) });
+    (steps * 10 * 16) as f64 / t.elapsed().as_secs_f64() / 1e9
+}
+
+/// Not a check: one core's kernel rate on batch 16's largest products against the core's FMA
+/// peak measured beside each run (the VM's clock moves; the ratio moves less).
+/// `cargo test --release --lib compute_rates -- --ignored --nocapture`
+#[cfg(target_arch = "x86_64")]
+#[test]
+#[ignore]
+fn compute_rates() {
+    if Simd::detect() != Simd::Avx2 && Simd::detect() != Simd::Avx512 {
+        return;
+    }
+    let mut rng = Rng::new(1);
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    for (m, k, n) in [
+        (64, 3072, 1024),
+        (128, 2560, 512),
+        (256, 640, 128),
+        (32, 384, 1024),
+    ] {
+        let w = PackedMatrix::new(
+            &rng.normal_vec(k * n),
+            &vec![0.0; n],
+            k,
+            n,
+            WeightPrecision::F32,
+        );
+        let a = rng.normal_vec(m * k);
+        let rows: Vec<usize> = (0..m).map(|r| r * k).collect();
+        let mut out = vec![0f32; m * n];
+        let reps = (2_000_000_000 / (2 * m * k * n)).max(1);
+        let ratios: Vec<f64> = (0..7)
+            .map(|_| {
+                let peak = fma_peak();
+                let t = std::time::Instant::now();
+                pool.install(|| (0..reps).for_each(|_| w.matmul(&a, &rows, &mut out)));
+                let rate = (2 * reps * m * k * n) as f64 / t.elapsed().as_secs_f64() / 1e9;
+                rate / peak.max(fma_peak())
+            })
+            .collect();
+        let mut sorted = ratios.clone();
+        sorted.sort_by(f64::total_cmp);
+        println!(
+            "M {m:3} K {k:5} N {n:5}, 1 thread: {:4.1}% of the FMA peak (median of 7; best {:4.1}%)",
+            100.0 * sorted[3],
+            100.0 * sorted[6]
+        );
     }
 }

@@ -6,18 +6,32 @@ use super::{MR, NR, Simd, from_bf16};
 #[cfg(target_arch = "x86_64")]
 use super::{avx2, avx512};
 
-// `Tile::run` dispatches AVX2 groups of 1 ..= 4 rows.
+// `avx2::group` dispatches groups of 1 ..= 6 rows, the streaming ones up to 4.
 #[cfg(target_arch = "x86_64")]
-const _: () = assert!(avx2::ROWS == 4, "dispatch a half_tile for every group size");
+const _: () = assert!(
+    avx2::STREAM_ROWS == 4 && avx2::REUSE_ROWS == 6,
+    "dispatch a half_tile for every group size"
+);
 
-/// How many passes over a block's weights a tile of `rows` rows makes: the AVX2 kernel runs
-/// half panels × groups of up to `avx2::ROWS` rows, the others the whole tile at once.
+/// How many passes over a block's weights a streaming tile of `rows` rows makes: the AVX2 kernel
+/// runs half panels × groups of up to `avx2::STREAM_ROWS` rows, the others the whole tile at once.
 pub(super) fn passes(rows: usize, simd: Simd) -> usize {
     match simd {
         #[cfg(target_arch = "x86_64")]
-        Simd::Avx2 => 2 * rows.div_ceil(avx2::ROWS),
+        Simd::Avx2 => 2 * rows.div_ceil(avx2::STREAM_ROWS),
         _ => 1,
     }
+}
+
+/// How a tile meets its block of weights.
+#[derive(Clone, Copy)]
+pub(super) enum Feed {
+    /// The product has few rows and is bound by streaming its weights from memory: while this
+    /// block is computed, the next is prefetched, and this tile's first pass over it is `pass`.
+    Stream { next: Prefetch, pass: usize },
+    /// The product has many rows: the block is reused from L1 by every tile and the prefetches
+    /// would only take issue slots from the multiply-adds.
+    Reuse,
 }
 
 /// The block after the current one, to be brought into L2 while this one is computed: pass `q`
@@ -80,10 +94,9 @@ pub(super) struct Tile<'a> {
     /// `Some(bias)` on the depth range's first block (C starts at the bias), `None` after (C
     /// accumulates).
     pub(super) bias: Option<&'a [f32]>,
-    /// The next block, and this tile's first pass over the current one (the AVX2 kernel
-    /// prefetches it; the AVX-512 tile and the portable loops make one pass and do not).
-    pub(super) next: Prefetch,
-    pub(super) pass: usize,
+    /// Whether to prefetch the next block (only the AVX2 kernel does; the AVX-512 tile and the
+    /// portable loops make one pass and do not).
+    pub(super) feed: Feed,
 }
 
 impl Tile<'_> {
@@ -117,19 +130,27 @@ impl Tile<'_> {
             },
             #[cfg(target_arch = "x86_64")]
             Simd::Avx2 => {
-                // 16 ymm registers hold 4 rows × 16 columns: the tile runs as half panels
-                // × row groups of up to `avx2::ROWS`.
-                for (group, r0) in (0..self.rows.len()).step_by(avx2::ROWS).enumerate() {
+                // 16 ymm registers hold 4 (streaming) or 6 rows × 16 columns: the tile runs as
+                // half panels × row groups.
+                let size = match self.feed {
+                    Feed::Stream { .. } => avx2::STREAM_ROWS,
+                    Feed::Reuse => avx2::REUSE_ROWS,
+                };
+                for (group, r0) in (0..self.rows.len()).step_by(size).enumerate() {
+                    let rows = (self.rows.len() - r0).min(size);
                     for half in 0..2 {
-                        let next = self.next.slice(self.pass + 2 * group + half);
                         // SAFETY: the CPU has AVX2 and FMA (`Simd::detect`); the contract is
-                        // asserted above and in `matmul`, and `r0 + R ≤ rows.len()`.
+                        // asserted above and in `matmul`, and `r0 + rows ≤ self.rows.len()`.
                         unsafe {
-                            match (self.rows.len() - r0).min(avx2::ROWS) {
-                                4 => avx2::half_tile::<4, W>(&mut self, w, r0, half, next),
-                                3 => avx2::half_tile::<3, W>(&mut self, w, r0, half, next),
-                                2 => avx2::half_tile::<2, W>(&mut self, w, r0, half, next),
-                                _ => avx2::half_tile::<1, W>(&mut self, w, r0, half, next),
+                            match self.feed {
+                                Feed::Stream { next, pass } => {
+                                    let next = next.slice(pass + 2 * group + half);
+                                    avx2::group::<true, W>(&mut self, w, r0, rows, half, next)
+                                }
+                                Feed::Reuse => {
+                                    let none = (std::ptr::null(), 0);
+                                    avx2::group::<false, W>(&mut self, w, r0, rows, half, none)
+                                }
                             }
                         }
                     }
