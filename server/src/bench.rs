@@ -2,12 +2,15 @@
 //! dynamics) against the machine's limits, for model configurations, batch sizes, samplers and
 //! weight precisions. Random weights: the cost does not depend on their values.
 //!
-//! Two probes run first, in the same process and thread setting: an sgemm (candle's matmul,
-//! 1024³) for peak arithmetic, and a sequential read of 256 MiB for memory bandwidth. Each row
-//! then reports the achieved GFLOP/s (multiply-adds of the U-Net's convolutions and embedding
-//! projections, ×2) and GB/s (packed weights streamed once per denoising step, whatever the
-//! batch, since guidance runs as one forward of 2B), the floor those two limits put on the replan,
-//! and the measured time as a multiple of it. Medians over repeats (the machine is shared).
+//! Two probes, in the same process and thread setting: an sgemm (candle's matmul, 1024³) for peak
+//! arithmetic, and a sequential read of 256 MiB for memory bandwidth. They run once at the start
+//! (the header line) and again before every timed repeat, because a shared VM's speed moves
+//! within seconds (the sgemm probe read 65–186 GFLOP/s in one session): a repeat is compared
+//! with the limits measured beside it. Each row reports the achieved GFLOP/s (multiply-adds of
+//! the U-Net's convolutions and embedding projections, ×2) and GB/s (packed weights streamed once
+//! per denoising step, whatever the batch, since guidance runs as one forward of 2B), the floor
+//! those two limits put on the replan, and the measured time as a multiple of it: medians over
+//! the repeats of the time, of each repeat's floor and of each repeat's ratio.
 
 use crate::policy::language::InstructionEmbedding;
 use crate::policy::model::{SkillDiffuser, UnetWeights};
@@ -102,42 +105,87 @@ fn time_ms(repeats: usize, mut f: impl FnMut() -> anyhow::Result<()>) -> anyhow:
     Ok(median(times))
 }
 
-/// Runs the sgemm and memory-read probes.
-pub fn probes() -> anyhow::Result<Probes> {
-    let n = 1024;
-    let a = Tensor::ones((n, n), DType::F32, &Device::Cpu)?;
-    let b = Tensor::ones((n, n), DType::F32, &Device::Cpu)?;
-    let ms = time_ms(7, || {
-        a.matmul(&b)?;
-        Ok(())
-    })?;
-    let sgemm_gflops = 2.0 * (n * n * n) as f64 / (ms * 1e6);
-    // Sixteen independent accumulators so the loop vectorises and is not latency bound; one
-    // share of the buffer per thread, as the packed kernels split their weights.
-    let buf: Vec<f32> = (0..64 << 20).map(|i| (i % 7) as f32).collect();
-    let share = buf.len().div_ceil(rayon::current_num_threads());
-    let mut sink = 0f32;
-    let ms = time_ms(5, || {
-        sink += buf
-            .par_chunks(share)
-            .map(|part| {
-                let mut acc = [0f32; 16];
-                for chunk in part.chunks_exact(16) {
-                    for (a, x) in acc.iter_mut().zip(chunk) {
-                        *a += x;
+/// The probes' inputs, made once and measured as often as needed.
+pub struct Prober {
+    a: Tensor,
+    b: Tensor,
+    buf: Vec<f32>,
+}
+
+/// sgemm size of the arithmetic probe.
+const PROBE_N: usize = 1024;
+/// Runs of each probe at the start, and beside each timed repeat.
+const PROBE_RUNS: usize = 5;
+const PROBE_RUNS_BESIDE: usize = 3;
+
+impl Prober {
+    pub fn new() -> anyhow::Result<Self> {
+        let n = PROBE_N;
+        Ok(Self {
+            a: Tensor::ones((n, n), DType::F32, &Device::Cpu)?,
+            b: Tensor::ones((n, n), DType::F32, &Device::Cpu)?,
+            buf: (0..64 << 20).map(|i| (i % 7) as f32).collect(),
+        })
+    }
+
+    /// Medians of `runs` sgemms and `runs` reads.
+    pub fn measure(&self, runs: usize) -> anyhow::Result<Probes> {
+        let n = PROBE_N;
+        let ms = time_ms(runs, || {
+            self.a.matmul(&self.b)?;
+            Ok(())
+        })?;
+        let sgemm_gflops = 2.0 * (n * n * n) as f64 / (ms * 1e6);
+        // Sixteen independent accumulators so the loop vectorises and is not latency bound; one
+        // share of the buffer per thread, as the packed kernels split their weights.
+        let share = self.buf.len().div_ceil(rayon::current_num_threads());
+        let mut sink = 0f32;
+        let ms = time_ms(runs, || {
+            sink += self
+                .buf
+                .par_chunks(share)
+                .map(|part| {
+                    let mut acc = [0f32; 16];
+                    for chunk in part.chunks_exact(16) {
+                        for (a, x) in acc.iter_mut().zip(chunk) {
+                            *a += x;
+                        }
                     }
-                }
-                acc.iter().sum::<f32>()
-            })
-            .sum::<f32>();
-        Ok(())
-    })?;
-    std::hint::black_box(sink);
-    Ok(Probes {
-        threads: candle_core::utils::get_num_threads(),
-        sgemm_gflops,
-        read_gbs: (buf.len() * 4) as f64 / (ms * 1e6),
-    })
+                    acc.iter().sum::<f32>()
+                })
+                .sum::<f32>();
+            Ok(())
+        })?;
+        std::hint::black_box(sink);
+        Ok(Probes {
+            threads: candle_core::utils::get_num_threads(),
+            sgemm_gflops,
+            read_gbs: (self.buf.len() * 4) as f64 / (ms * 1e6),
+        })
+    }
+}
+
+/// Runs the sgemm and memory-read probes once.
+pub fn probes() -> anyhow::Result<Probes> {
+    Prober::new()?.measure(PROBE_RUNS)
+}
+
+/// `repeats` timed runs of `f` (after one warm-up), each right after its own probes: each run's
+/// milliseconds and the limits measured beside it.
+fn time_beside_probes(
+    prober: &Prober,
+    repeats: usize,
+    mut f: impl FnMut() -> anyhow::Result<()>,
+) -> anyhow::Result<Vec<(f64, Probes)>> {
+    f()?;
+    (0..repeats.max(1))
+        .map(|_| {
+            let p = prober.measure(PROBE_RUNS_BESIDE)?;
+            let t = Instant::now();
+            f()?;
+            Ok((t.elapsed().as_secs_f64() * 1e3, p))
+        })
+        .collect()
 }
 
 /// A config name of `--configs` (`default`, `paper` or a JSON file) as a model config.
@@ -167,7 +215,7 @@ pub(crate) fn resolve(name: &str) -> anyhow::Result<ModelConfig> {
 }
 
 /// Times every cell of one model configuration.
-fn bench_config(name: &str, args: &BenchArgs, probes: &Probes) -> anyhow::Result<Vec<Row>> {
+fn bench_config(name: &str, args: &BenchArgs, prober: &Prober) -> anyhow::Result<Vec<Row>> {
     let cfg = resolve(name)?;
     cfg.validate()?;
     let store = ParamStore::new(0);
@@ -205,18 +253,27 @@ fn bench_config(name: &str, args: &BenchArgs, probes: &Probes) -> anyhow::Result
                         })
                         .collect()
                 };
-                let ms = time_ms(args.repeats, || {
+                let runs = time_beside_probes(prober, args.repeats, || {
                     plan_step(&model, sampler, inputs())?;
                     Ok(())
                 })?;
                 let samples = b * if guided { 2 } else { 1 };
                 let gflop = (steps * samples * 2 * macs) as f64 / 1e9;
                 let gb = (steps * bytes) as f64 / 1e9;
-                let (flop_ms, read_ms) = (
-                    gflop / probes.sgemm_gflops * 1e3,
-                    gb / probes.read_gbs * 1e3,
-                );
-                let floor_ms = flop_ms.max(read_ms);
+                let limits = |p: &Probes| (gflop / p.sgemm_gflops * 1e3, gb / p.read_gbs * 1e3);
+                let floor = |p: &Probes| {
+                    let (flop_ms, read_ms) = limits(p);
+                    flop_ms.max(read_ms)
+                };
+                let ms = median(runs.iter().map(|r| r.0).collect());
+                let floor_ms = median(runs.iter().map(|r| floor(&r.1)).collect());
+                let times_floor = median(runs.iter().map(|r| r.0 / floor(&r.1)).collect());
+                // Which limit binds, by the median probes.
+                let (flop_ms, read_ms) = limits(&Probes {
+                    threads: runs[0].1.threads,
+                    sgemm_gflops: median(runs.iter().map(|r| r.1.sgemm_gflops).collect()),
+                    read_gbs: median(runs.iter().map(|r| r.1.read_gbs).collect()),
+                });
                 rows.push(Row {
                     config: name.into(),
                     unet_params,
@@ -238,7 +295,7 @@ fn bench_config(name: &str, args: &BenchArgs, probes: &Probes) -> anyhow::Result
                         "flops"
                     },
                     floor_ms,
-                    times_floor: ms / floor_ms,
+                    times_floor,
                 });
                 print_row(rows.last().expect("just pushed"));
             }
@@ -274,7 +331,8 @@ fn print_row(r: &Row) {
 
 /// Runs the probes and the benchmark, prints a table, optionally writes JSON.
 pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
-    let p = probes()?;
+    let prober = Prober::new()?;
+    let p = prober.measure(PROBE_RUNS)?;
     println!(
         "machine ({} matmul thread(s)): sgemm 1024³ {:.0} GFLOP/s, sequential read 256 MiB {:.1} GB/s\n",
         p.threads, p.sgemm_gflops, p.read_gbs
@@ -286,7 +344,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     let mut rows = Vec::new();
     for name in &args.configs {
-        rows.extend(bench_config(name, args, &p)?);
+        rows.extend(bench_config(name, args, &prober)?);
     }
     if let Some(path) = &args.json {
         let doc = serde_json::json!({"probes": p, "rows": rows});
