@@ -110,10 +110,7 @@ impl Conv {
         if let Some(packed) = &self.packed {
             return self.packed_forward(packed, xs, 2);
         }
-        // Training: stride 1, then every other output kept (all ops have a backward).
-        let h = self.forward(xs)?;
-        let (b, l, c) = h.dims3()?;
-        h.reshape((b, l / 2, 2, c))?.narrow(2, 0, 1)?.squeeze(2)
+        self.training_forward(xs, 2)
     }
 
     fn packed_forward(
@@ -130,6 +127,36 @@ impl Conv {
             stride,
             live,
         })
+    }
+
+    /// The differentiable convolution at `stride`: im2col over the live taps, one matmul, the
+    /// bias added over rows. At stride 2 only the kept outputs are computed (the down-sampling
+    /// layers once ran at stride 1 and dropped every other row, whose backward was a copy of the
+    /// whole gradient through a concatenation).
+    fn training_forward(&self, xs: &Tensor, stride: usize) -> Result<Tensor> {
+        let (b, l, c_in) = xs.dims3()?;
+        let live = self.live_taps(l, stride)?;
+        let k = live.len();
+        // The same convolution over the live taps: padding shrinks by the taps left out.
+        let pad = (self.pad.0 - live.start, self.pad.1 - (self.k - live.end));
+        let patches = if k == 1 && pad == (0, 0) && stride == 1 {
+            xs.contiguous()?
+        } else {
+            // (B, L_out, k·C_in), tap-major
+            xs.contiguous()?.apply_op1(Im2colOp { k, pad, stride })?
+        };
+        let l_out = patches.dim(1)?;
+        let c_out = self.bias.dim(0)?;
+        let w = self
+            .weight
+            .narrow(0, live.start, k)?
+            .reshape((k * c_in, c_out))?;
+        patches
+            .reshape((b * l_out, k * c_in))?
+            .matmul(&w)?
+            .unsqueeze(0)? // (1, B·L_out, C_out)
+            .apply_op2(&self.bias.unsqueeze(0)?, AddOverRowsOp)? // bias gradient: one column sum
+            .reshape((b, l_out, c_out))
     }
 }
 
@@ -181,28 +208,7 @@ impl Module for Conv {
         if let Some(packed) = &self.packed {
             return self.packed_forward(packed, xs, 1);
         }
-        let (b, l, c_in) = xs.dims3()?;
-        let live = self.live_taps(l, 1)?;
-        let k = live.len();
-        // The same convolution over the live taps: padding shrinks by the taps left out.
-        let pad = (self.pad.0 - live.start, self.pad.1 - (self.k - live.end));
-        let patches = if k == 1 && pad == (0, 0) {
-            xs.contiguous()?
-        } else {
-            xs.contiguous()?.apply_op1(Im2colOp { k, pad })? // (B, L_out, k·C_in), tap-major
-        };
-        let l_out = patches.dim(1)?;
-        let c_out = self.bias.dim(0)?;
-        let w = self
-            .weight
-            .narrow(0, live.start, k)?
-            .reshape((k * c_in, c_out))?;
-        patches
-            .reshape((b * l_out, k * c_in))?
-            .matmul(&w)?
-            .unsqueeze(0)? // (1, B·L_out, C_out)
-            .apply_op2(&self.bias.unsqueeze(0)?, AddOverRowsOp)? // bias gradient: one column sum
-            .reshape((b, l_out, c_out))
+        self.training_forward(xs, 1)
     }
 }
 

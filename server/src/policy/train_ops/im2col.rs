@@ -4,28 +4,38 @@ use super::{contiguous, with_f32s};
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor, bail};
 
 /// A convolution's patches: zero-padded `x (B, L, C)` → `(B, L_out, k·C)`, tap-major (row `t`
-/// holds padded positions `t … t + k − 1`), `L_out = L + pad.0 + pad.1 − k + 1`. One copy
+/// holds padded positions `t·stride … t·stride + k − 1`), `L_out = (L + pad.0 + pad.1 − k) /
+/// stride + 1`. One copy
 /// forward and one accumulation backward, where padding, `k` shifted views and their
 /// concatenation were each a strided copy forward and again backward.
 #[derive(Debug, Clone, Copy)]
 pub struct Im2colOp {
     pub k: usize,
     pub pad: (usize, usize),
+    /// Input positions between consecutive output rows (2: a down-sampling convolution computes
+    /// only the outputs it keeps).
+    pub stride: usize,
 }
 
 impl Im2colOp {
     fn dims(&self, x: &Shape) -> Result<(usize, usize, usize, usize)> {
         let (b, l, c) = x.dims3()?;
         let padded = l + self.pad.0 + self.pad.1;
-        if self.k == 0 || padded < self.k {
-            bail!("im2col: kernel {} over {padded} padded positions", self.k)
+        if self.k == 0 || self.stride == 0 || padded < self.k {
+            bail!(
+                "im2col: kernel {} at stride {} over {padded} padded positions",
+                self.k,
+                self.stride
+            )
         }
-        Ok((b, l, c, padded + 1 - self.k))
+        Ok((b, l, c, (padded - self.k) / self.stride + 1))
     }
 
     /// For output row `t` and tap `j`, the input position it reads, if not padding.
     fn source(&self, t: usize, j: usize, l: usize) -> Option<usize> {
-        (t + j).checked_sub(self.pad.0).filter(|&i| i < l)
+        (t * self.stride + j)
+            .checked_sub(self.pad.0)
+            .filter(|&i| i < l)
     }
 }
 

@@ -164,31 +164,47 @@ fn layer_norm_matches_the_primitives_in_value_and_gradient() -> Result<()> {
 #[test]
 fn im2col_matches_padded_shifted_views_in_value_and_gradient() -> Result<()> {
     let dev = Device::Cpu;
-    for (k, pad, l) in [
-        (5, (2, 2), 8),
-        (3, (1, 1), 1),
-        (1, (0, 0), 4),
-        (2, (0, 1), 3),
+    for (k, pad, l, stride) in [
+        (5, (2, 2), 8, 1),
+        (3, (1, 1), 1, 1),
+        (1, (0, 0), 4, 1),
+        (2, (0, 1), 3, 1),
+        (3, (1, 1), 8, 2),
+        (2, (0, 1), 2, 2),
+        (5, (2, 2), 7, 3),
     ] {
         let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (3, l, 4), &dev)?)?;
-        let fused = x.apply_op1(Im2colOp { k, pad })?;
-        // The primitive path conv1d used before: pad, k shifted views, concatenated.
+        let fused = x.apply_op1(Im2colOp { k, pad, stride })?;
+        // The primitive path conv1d used before: pad, k shifted views, concatenated, and at a
+        // stride every `stride`-th row kept.
         let padded = x.pad_with_zeros(1, pad.0, pad.1)?;
         let l_out = padded.dim(1)? + 1 - k;
         let views = (0..k)
             .map(|j| padded.narrow(1, j, l_out))
             .collect::<Result<Vec<_>>>()?;
-        let prim = Tensor::cat(&views, 2)?;
-        assert!(max_diff(&fused, &prim) == 0.0, "k {k} pad {pad:?}");
+        let kept: Vec<u32> = (0..l_out as u32).step_by(stride).collect();
+        let kept = Tensor::new(kept.as_slice(), &dev)?;
+        let prim = Tensor::cat(&views, 2)?.contiguous()?.index_select(&kept, 1)?;
+        assert!(
+            max_diff(&fused, &prim) == 0.0,
+            "k {k} pad {pad:?} stride {stride}"
+        );
         let up = Tensor::randn(0f32, 1.0, prim.shape(), &dev)?;
         let gf = (fused * &up)?.sum_all()?.backward()?;
         let gp = (prim * &up)?.sum_all()?.backward()?;
         let t = x.as_tensor();
         let err = max_diff(gf.get(t).expect("dx"), gp.get(t).expect("dx"));
-        assert!(err <= 1e-5, "k {k} pad {pad:?}: {err}");
+        assert!(err <= 1e-5, "k {k} pad {pad:?} stride {stride}: {err}");
     }
     let x = Tensor::zeros((1, 2, 3), candle_core::DType::F32, &dev)?;
-    assert!(x.apply_op1(Im2colOp { k: 4, pad: (0, 1) }).is_err());
+    for (k, stride) in [(4, 1), (2, 0)] {
+        let op = Im2colOp {
+            k,
+            pad: (0, 1),
+            stride,
+        };
+        assert!(x.apply_op1(op).is_err(), "k {k} stride {stride}");
+    }
     Ok(())
 }
 
