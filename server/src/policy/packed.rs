@@ -9,7 +9,8 @@
 //!
 //! Blocking (BLIS-style, sized for a 48 KB L1 and 2 MB L2): `K` in blocks of [`KC`], `N` in
 //! panels of [`NR`] columns, `M` in tiles of [`MR`] rows; the packed layout is
-//! `[k block][panel][k in block][NR]`. The AVX-512 tile keeps `MR × NR` accumulators in 16
+//! `[k block][panel][half][k in block][NR / 2]`: each half panel of a block is contiguous, so a
+//! pass over 16 columns reads its weights in order. The AVX-512 tile keeps `MR × NR` accumulators in 16
 //! registers; the AVX2 + FMA tile does the same arithmetic as half panels × 4-row groups (bit for
 //! bit the AVX-512 result); other CPUs run the same blocking with portable loops.
 
@@ -21,6 +22,8 @@ use tile::{Feed, Prefetch, Tile, Weight, passes};
 
 /// Columns per panel: two AVX-512 registers.
 pub const NR: usize = 32;
+/// Columns of a half panel: one AVX-512 register, two AVX2 ones.
+pub const HALF: usize = NR / 2;
 /// Rows per register tile.
 pub const MR: usize = 12;
 /// Depth of a K block: one `KC × NR` f32 panel block is 32 KB and stays in L1 across all tiles.
@@ -87,9 +90,12 @@ impl PackedMatrix {
         for kb in (0..k).step_by(KC) {
             let kc = KC.min(k - kb);
             for p in 0..np {
-                for kk in kb..kb + kc {
-                    for j in p * NR..(p + 1) * NR {
-                        packed.push(if j < n { w[kk * n + j] } else { 0.0 });
+                for half in 0..2 {
+                    let cols = p * NR + half * HALF..p * NR + (half + 1) * HALF;
+                    for kk in kb..kb + kc {
+                        for j in cols.clone() {
+                            packed.push(if j < n { w[kk * n + j] } else { 0.0 });
+                        }
                     }
                 }
             }
@@ -214,9 +220,11 @@ impl PackedMatrix {
         let stream = m <= STREAM_MAX_ROWS;
         let block_passes: usize = (0..m).step_by(MR).map(|mb| passes(m - mb, simd)).sum();
         while let Some(block) = blocks.next() {
+            // The span from the first live weight of the next block's first half to the last of
+            // its second (a block cut by the depth range brings the dead rows between them too).
             let next = blocks.peek().map_or(Prefetch::NONE, |b| Prefetch {
                 start: self.block_start(b),
-                bytes: b.rows.len() * NR * self.weight_bytes(),
+                bytes: (b.halves[1] + b.rows.len() * HALF - b.halves[0]) * self.weight_bytes(),
                 passes: block_passes,
             });
             let mut pass = 0;
@@ -238,10 +246,11 @@ impl PackedMatrix {
                     },
                 };
                 pass += passes(rows.len(), simd);
-                let len = block.rows.len() * NR;
+                let len = block.rows.len() * HALF;
+                let [h0, h1] = block.halves;
                 match &self.panels {
-                    Panels::F32(w) => tile.run(&w[block.offset..block.offset + len], simd),
-                    Panels::Bf16(w) => tile.run(&w[block.offset..block.offset + len], simd),
+                    Panels::F32(w) => tile.run([&w[h0..h0 + len], &w[h1..h1 + len]], simd),
+                    Panels::Bf16(w) => tile.run([&w[h0..h0 + len], &w[h1..h1 + len]], simd),
                 }
             }
         }
@@ -259,11 +268,15 @@ impl PackedMatrix {
             // This block's share of `depth`: a contiguous run of its rows (maybe none).
             let (lo, hi) = (kb.max(depth.start), (kb + kc).min(depth.end));
             let panels = if lo < hi { panels.clone() } else { 0..0 };
-            // The packed layout is [k block][panel][k in block][NR]; earlier blocks are full.
-            panels.map(move |panel| Block {
-                panel,
-                rows: lo..hi,
-                offset: kb * np * NR + panel * kc * NR + (lo - kb) * NR,
+            // The packed layout is [k block][panel][half][k in block][HALF]; earlier blocks are
+            // full.
+            panels.map(move |panel| {
+                let first = kb * np * NR + panel * kc * NR + (lo - kb) * HALF;
+                Block {
+                    panel,
+                    rows: lo..hi,
+                    halves: [first, first + kc * HALF],
+                }
             })
         })
     }
@@ -278,8 +291,8 @@ impl PackedMatrix {
     /// Where a block's packed weights begin (an address to prefetch, never read through).
     fn block_start(&self, b: &Block) -> *const i8 {
         match &self.panels {
-            Panels::F32(w) => w[b.offset..].as_ptr() as *const i8,
-            Panels::Bf16(w) => w[b.offset..].as_ptr() as *const i8,
+            Panels::F32(w) => w[b.halves[0]..].as_ptr() as *const i8,
+            Panels::Bf16(w) => w[b.halves[0]..].as_ptr() as *const i8,
         }
     }
 }
@@ -289,8 +302,8 @@ struct Block {
     panel: usize,
     /// Rows of W (columns of A).
     rows: Range<usize>,
-    /// Where they begin in the packed weights.
-    offset: usize,
+    /// Where they begin in the packed weights, in each half panel.
+    halves: [usize; 2],
 }
 
 mod tile;

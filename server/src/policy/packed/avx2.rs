@@ -1,7 +1,7 @@
 //! The AVX2 + FMA kernel: the AVX-512 tile's arithmetic (each element starts at the bias or C and
 //! takes one fused multiply-add per K row, in order), so both give bit-identical results.
 
-use super::{NR, Tile, Weight};
+use super::{HALF, Tile, Weight};
 use std::arch::x86_64::*;
 
 /// Rows per register group when the product streams its weights: 2 accumulators per row, 2
@@ -34,7 +34,8 @@ unsafe fn load8<W: Weight>(p: *const W) -> __m256 {
     }
 }
 
-/// Rows `r0 .. r0 + R` × columns `16·half .. 16·half + 16` of the tile in 2·R registers. When
+/// Rows `r0 .. r0 + R` × columns `16·half .. 16·half + 16` of the tile in 2·R registers, from
+/// `w`, that half panel's `t.kc · HALF` weights. When
 /// `STREAM`, the `next` bytes (the next block's share for this pass) are prefetched into L2 on
 /// the way, and this block's weights ahead into L1.
 ///
@@ -81,14 +82,11 @@ unsafe fn half_tile<const R: usize, const STREAM: bool, W: Weight>(
                     due -= t.kc;
                 }
                 // The first pass over a panel brings its weights from DRAM: ask ahead.
-                let ahead = wp.wrapping_add((kk + PREFETCH) * NR) as *const i8;
+                let ahead = wp.wrapping_add((kk + PREFETCH) * HALF) as *const i8;
                 _mm_prefetch::<_MM_HINT_T0>(ahead);
-                if !W::BF16 {
-                    _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(64));
-                }
             }
-            let w0 = load8(wp.add(kk * NR + col));
-            let w1 = load8(wp.add(kk * NR + col + 8));
+            let w0 = load8(wp.add(kk * HALF));
+            let w1 = load8(wp.add(kk * HALF + 8));
             for r in 0..R {
                 let x = _mm256_set1_ps(*rows[r].add(kk));
                 acc[r][0] = _mm256_fmadd_ps(x, w0, acc[r][0]);

@@ -1,9 +1,9 @@
 //! The AVX-512F register tile: `MR × NR` accumulators in 2·MR zmm registers.
 
-use super::{NR, Tile, Weight};
+use super::{HALF, Tile, Weight};
 use std::arch::x86_64::*;
 
-/// Prefetch distance in K rows of a panel (`PREFETCH · NR` weights ahead).
+/// Prefetch distance in K rows of a panel (`PREFETCH · HALF` weights ahead in each half).
 const PREFETCH: usize = 32;
 
 /// Loads 16 weights as f32 (bf16 widens by a 16-bit shift, which is exact).
@@ -27,10 +27,10 @@ unsafe fn load16<W: Weight>(p: *const W) -> __m512 {
 ///
 /// # Safety
 /// The CPU has AVX-512F; `t.rows.len() == R`; every `t.rows[r] + t.kb + t.kc ≤ t.a.len()`;
-/// `t.c` holds `(R − 1)·t.ldc + NR` elements (and `t.bias`, if any, `NR`); `w` holds
-/// `t.kc · NR` weights. `Tile::run` and `PackedMatrix::matmul` assert all of these.
+/// `t.c` holds `(R − 1)·t.ldc + NR` elements (and `t.bias`, if any, `NR`); each half
+/// panel of `w` holds `t.kc · HALF` weights. `Tile::run` and `PackedMatrix::matmul` assert all of these.
 #[target_feature(enable = "avx512f")]
-pub(super) unsafe fn tile<const R: usize, W: Weight>(t: &mut Tile<'_>, w: &[W]) {
+pub(super) unsafe fn tile<const R: usize, W: Weight>(t: &mut Tile<'_>, w: [&[W]; 2]) {
     // SAFETY: every pointer below stays inside A, C, the bias or W by the contract above;
     // the prefetches use `wrapping_add` and never dereference.
     unsafe {
@@ -48,17 +48,14 @@ pub(super) unsafe fn tile<const R: usize, W: Weight>(t: &mut Tile<'_>, w: &[W]) 
         for (r, row) in rows.iter_mut().enumerate() {
             *row = t.a.as_ptr().add(t.rows[r] + t.kb);
         }
-        let wp = w.as_ptr();
+        let (w0p, w1p) = (w[0].as_ptr(), w[1].as_ptr());
         for kk in 0..t.kc {
-            // Weights come from DRAM once: ask for them PREFETCH rows ahead of use (a hint
-            // that never faults, so running past the end is harmless).
-            let ahead = wp.wrapping_add((kk + PREFETCH) * NR) as *const i8;
-            _mm_prefetch::<_MM_HINT_T0>(ahead);
-            if !W::BF16 {
-                _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(64));
-            }
-            let w0 = load16(wp.add(kk * NR));
-            let w1 = load16(wp.add(kk * NR + 16));
+            // Weights come from DRAM once: ask for both halves' PREFETCH rows ahead of use (a
+            // hint that never faults, so running past the end is harmless).
+            _mm_prefetch::<_MM_HINT_T0>(w0p.wrapping_add((kk + PREFETCH) * HALF) as *const i8);
+            _mm_prefetch::<_MM_HINT_T0>(w1p.wrapping_add((kk + PREFETCH) * HALF) as *const i8);
+            let w0 = load16(w0p.add(kk * HALF));
+            let w1 = load16(w1p.add(kk * HALF));
             for r in 0..R {
                 let x = _mm512_set1_ps(*rows[r].add(kk));
                 acc[r][0] = _mm512_fmadd_ps(x, w0, acc[r][0]);

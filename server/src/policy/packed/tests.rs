@@ -69,7 +69,8 @@ fn tiles_with(simd: Simd, feed: Feed) -> Vec<f32> {
             bias: (kb == 0).then(|| &packed.bias[..NR]),
             feed,
         };
-        tile.run(&panels[offset..offset + kc * NR], simd);
+        let (h0, h1) = (offset, offset + kc * HALF);
+        tile.run([&panels[h0..h1], &panels[h1..h1 + kc * HALF]], simd);
         offset += kc * NR;
     }
     c

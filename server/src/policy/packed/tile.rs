@@ -2,7 +2,7 @@
 //! CPU's vector unit (AVX-512F, AVX2 + FMA) or portable loops — and the prefetch of the block
 //! after it.
 
-use super::{MR, NR, Simd, from_bf16};
+use super::{HALF, MR, NR, Simd, from_bf16};
 #[cfg(target_arch = "x86_64")]
 use super::{avx2, avx512};
 
@@ -100,14 +100,18 @@ pub(super) struct Tile<'a> {
 }
 
 impl Tile<'_> {
-    pub(super) fn run<W: Weight>(mut self, w: &[W], simd: Simd) {
+    /// `w`: the block's two half panels, `kc` rows of `HALF` weights each.
+    pub(super) fn run<W: Weight>(mut self, w: [&[W]; 2], simd: Simd) {
         // What the kernel reads and writes, checked here (once per tile, not per element):
         // `matmul` asserted that every row of A holds K values; these bound C and W.
         assert!(
             self.rows.len() <= MR && self.c.len() >= (self.rows.len() - 1) * self.ldc + NR,
             "tile out of C"
         );
-        assert!(w.len() >= self.kc * NR, "panel shorter than the K block");
+        assert!(
+            w.iter().all(|h| h.len() >= self.kc * HALF),
+            "panel shorter than the K block"
+        );
         match simd {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: the CPU has AVX-512F (`Simd::detect`); `tile`'s contract (A rows, C
@@ -145,11 +149,13 @@ impl Tile<'_> {
                             match self.feed {
                                 Feed::Stream { next, pass } => {
                                     let next = next.slice(pass + 2 * group + half);
-                                    avx2::group::<true, W>(&mut self, w, r0, rows, half, next)
+                                    avx2::group::<true, W>(&mut self, w[half], r0, rows, half, next)
                                 }
                                 Feed::Reuse => {
                                     let none = (std::ptr::null(), 0);
-                                    avx2::group::<false, W>(&mut self, w, r0, rows, half, none)
+                                    avx2::group::<false, W>(
+                                        &mut self, w[half], r0, rows, half, none,
+                                    )
                                 }
                             }
                         }
@@ -161,7 +167,7 @@ impl Tile<'_> {
     }
 
     /// The same arithmetic without intrinsics (any CPU; also the reference the tests compare to).
-    fn portable<W: Weight>(self, w: &[W]) {
+    fn portable<W: Weight>(self, w: [&[W]; 2]) {
         for (r, &start) in self.rows.iter().enumerate() {
             let a = &self.a[start + self.kb..start + self.kb + self.kc];
             let mut acc = [0f32; NR];
@@ -171,7 +177,7 @@ impl Tile<'_> {
             }
             for (kk, &x) in a.iter().enumerate() {
                 for (j, acc) in acc.iter_mut().enumerate() {
-                    *acc += x * w[kk * NR + j].value();
+                    *acc += x * w[j / HALF][kk * HALF + j % HALF].value();
                 }
             }
             self.c[r * self.ldc..r * self.ldc + NR].copy_from_slice(&acc);

@@ -184,7 +184,9 @@ fn im2col_matches_padded_shifted_views_in_value_and_gradient() -> Result<()> {
             .collect::<Result<Vec<_>>>()?;
         let kept: Vec<u32> = (0..l_out as u32).step_by(stride).collect();
         let kept = Tensor::new(kept.as_slice(), &dev)?;
-        let prim = Tensor::cat(&views, 2)?.contiguous()?.index_select(&kept, 1)?;
+        let prim = Tensor::cat(&views, 2)?
+            .contiguous()?
+            .index_select(&kept, 1)?;
         assert!(
             max_diff(&fused, &prim) == 0.0,
             "k {k} pad {pad:?} stride {stride}"
