@@ -142,20 +142,18 @@ impl Tile<'_> {
                 };
                 for (group, r0) in (0..self.rows.len()).step_by(size).enumerate() {
                     let rows = (self.rows.len() - r0).min(size);
-                    for half in 0..2 {
+                    for (half, w) in w.into_iter().enumerate() {
                         // SAFETY: the CPU has AVX2 and FMA (`Simd::detect`); the contract is
                         // asserted above and in `matmul`, and `r0 + rows ≤ self.rows.len()`.
                         unsafe {
                             match self.feed {
                                 Feed::Stream { next, pass } => {
                                     let next = next.slice(pass + 2 * group + half);
-                                    avx2::group::<true, W>(&mut self, w[half], r0, rows, half, next)
+                                    avx2::group::<true, W>(&mut self, w, r0, rows, half, next)
                                 }
                                 Feed::Reuse => {
                                     let none = (std::ptr::null(), 0);
-                                    avx2::group::<false, W>(
-                                        &mut self, w[half], r0, rows, half, none,
-                                    )
+                                    avx2::group::<false, W>(&mut self, w, r0, rows, half, none)
                                 }
                             }
                         }
