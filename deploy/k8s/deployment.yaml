@@ -37,7 +37,9 @@ spec:
             - { name: SKILLDIFFUSER_METRICS_ADDR, value: "0.0.0.0:9090" }
             - { name: SKILLDIFFUSER_SHUTDOWN_GRACE_SECS, value: "20" }
             - { name: SKILLDIFFUSER_LOG_FORMAT, value: json }
-            - { name: RAYON_NUM_THREADS, value: "1" }
+            # Both cores of the limit for the planner's matrix products (`serve --threads`): on
+            # loopback, 16 concurrent episodes got 1.2x the replans/s of one thread (docs/deploy.md).
+            - { name: SKILLDIFFUSER_THREADS, value: "2" }
             # Behind the proxy (envoy.yaml) an episode's calls arrive over the proxy's connections,
             # so episodes cannot belong to a connection (docs/deploy.md, "Security"). Either let
             # them belong to nobody, as here (anyone who reaches the pod and names an id may step
@@ -46,7 +48,8 @@ spec:
             - { name: SKILLDIFFUSER_EPISODE_OWNER, value: none }
             # - { name: SKILLDIFFUSER_API_KEYS_FILE, value: /etc/skilldiffuser/keys }
           # Sized from a measured run (docs/deploy.md): the model thread keeps one core busy
-          # under load; RSS stays under 400 MiB with the default limits.
+          # under load and its products use the second; RSS stays under 400 MiB with the default
+          # limits.
           resources:
             requests: { cpu: "1", memory: 512Mi }
             limits: { cpu: "2", memory: 1Gi }
