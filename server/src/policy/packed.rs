@@ -29,9 +29,10 @@ pub const MR: usize = 12;
 /// Depth of a K block: one `KC × NR` f32 panel block is 32 KB and stays in L1 across all tiles.
 pub const KC: usize = 256;
 /// The most rows a product has and still streams its weights with prefetches: each weight meets
-/// at most 16 rows, 8 FLOP per byte, near this machine's balance (two cores' 175 GFLOP/s over
-/// 28 GB/s, `bench`'s probes). Batch 1 with guidance has 2–16 rows, batch 16 has 32–256.
-pub const STREAM_MAX_ROWS: usize = 16;
+/// at most 8 rows, 4 FLOP per byte, below this machine's balance of 6–7 (two cores' 175 GFLOP/s
+/// over 28 GB/s, `bench`'s probes); at 16 rows (8 FLOP per byte) the multiply-adds bind. Batch
+/// 1 with guidance has 2–16 rows (16 at the full horizon), batch 16 has 32–256.
+pub const STREAM_MAX_ROWS: usize = 8;
 /// The smallest product (multiply-adds) worth splitting between threads: below it, handing the
 /// halves to the pool costs more than the second core saves.
 pub const PARALLEL_MIN_MACS: usize = 1 << 20;
