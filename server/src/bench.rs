@@ -260,20 +260,7 @@ fn bench_config(name: &str, args: &BenchArgs, prober: &Prober) -> anyhow::Result
                 let samples = b * if guided { 2 } else { 1 };
                 let gflop = (steps * samples * 2 * macs) as f64 / 1e9;
                 let gb = (steps * bytes) as f64 / 1e9;
-                let limits = |p: &Probes| (gflop / p.sgemm_gflops * 1e3, gb / p.read_gbs * 1e3);
-                let floor = |p: &Probes| {
-                    let (flop_ms, read_ms) = limits(p);
-                    flop_ms.max(read_ms)
-                };
-                let ms = median(runs.iter().map(|r| r.0).collect());
-                let floor_ms = median(runs.iter().map(|r| floor(&r.1)).collect());
-                let times_floor = median(runs.iter().map(|r| r.0 / floor(&r.1)).collect());
-                // Which limit binds, by the median probes.
-                let (flop_ms, read_ms) = limits(&Probes {
-                    threads: runs[0].1.threads,
-                    sgemm_gflops: median(runs.iter().map(|r| r.1.sgemm_gflops).collect()),
-                    read_gbs: median(runs.iter().map(|r| r.1.read_gbs).collect()),
-                });
+                let v = against_floor(&runs, gflop, gb);
                 rows.push(Row {
                     config: name.into(),
                     unet_params,
@@ -283,25 +270,55 @@ fn bench_config(name: &str, args: &BenchArgs, prober: &Prober) -> anyhow::Result
                         Sampler::Ddim { .. } => format!("DDIM-{steps}"),
                     },
                     batch: b,
-                    ms_per_replan: ms,
-                    ms_per_denoise_step: ms / steps as f64,
+                    ms_per_replan: v.ms,
+                    ms_per_denoise_step: v.ms / steps as f64,
                     gflop_per_replan: gflop,
                     gb_per_replan: gb,
-                    gflops: gflop / ms * 1e3,
-                    gbs: gb / ms * 1e3,
-                    bound: if read_ms >= flop_ms {
-                        "bandwidth"
-                    } else {
-                        "flops"
-                    },
-                    floor_ms,
-                    times_floor,
+                    gflops: gflop / v.ms * 1e3,
+                    gbs: gb / v.ms * 1e3,
+                    bound: v.bound,
+                    floor_ms: v.floor_ms,
+                    times_floor: v.times_floor,
                 });
                 print_row(rows.last().expect("just pushed"));
             }
         }
     }
     Ok(rows)
+}
+
+/// A cell's repeats against the floors measured beside them: medians of the time, of each
+/// repeat's floor and of each repeat's ratio, and which limit binds by the median probes.
+struct Verdict {
+    ms: f64,
+    floor_ms: f64,
+    times_floor: f64,
+    bound: &'static str,
+}
+
+/// `runs` of a replan that does `gflop` of arithmetic and streams `gb` of weights.
+fn against_floor(runs: &[(f64, Probes)], gflop: f64, gb: f64) -> Verdict {
+    let limits = |p: &Probes| (gflop / p.sgemm_gflops * 1e3, gb / p.read_gbs * 1e3);
+    let floor = |p: &Probes| {
+        let (flop_ms, read_ms) = limits(p);
+        flop_ms.max(read_ms)
+    };
+    let of = |f: &dyn Fn(&(f64, Probes)) -> f64| median(runs.iter().map(f).collect());
+    let (flop_ms, read_ms) = limits(&Probes {
+        threads: runs[0].1.threads,
+        sgemm_gflops: of(&|r| r.1.sgemm_gflops),
+        read_gbs: of(&|r| r.1.read_gbs),
+    });
+    Verdict {
+        ms: of(&|r| r.0),
+        floor_ms: of(&|r| floor(&r.1)),
+        times_floor: of(&|r| r.0 / floor(&r.1)),
+        bound: if read_ms >= flop_ms {
+            "bandwidth"
+        } else {
+            "flops"
+        },
+    }
 }
 
 fn store_params(store: &ParamStore, cfg: &ModelConfig) -> anyhow::Result<usize> {

@@ -223,11 +223,14 @@ impl PackedMatrix {
         while let Some(block) = blocks.next() {
             // The span from the first live weight of the next block's first half to the last of
             // its second (a block cut by the depth range brings the dead rows between them too).
-            let next = blocks.peek().map_or(Prefetch::NONE, |b| Prefetch {
-                start: self.block_start(b),
-                bytes: (b.halves[1] + b.rows.len() * HALF - b.halves[0]) * self.weight_bytes(),
-                passes: block_passes,
-            });
+            let next = match blocks.peek() {
+                Some(b) if stream => Prefetch {
+                    start: self.block_start(b),
+                    bytes: (b.halves[1] + b.rows.len() * HALF - b.halves[0]) * self.weight_bytes(),
+                    passes: block_passes,
+                },
+                _ => Prefetch::NONE,
+            };
             let mut pass = 0;
             for mb in (0..m).step_by(MR) {
                 let rows = &row_starts[mb..(mb + MR).min(m)];
