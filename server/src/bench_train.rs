@@ -83,7 +83,7 @@ fn forward_macs(model: &SkillDiffuser, tokens: usize) -> anyhow::Result<usize> {
         anyhow::bail!("bench-train times diffusion planners; this config is flat_bc")
     };
     let unet = unet
-        .frozen(WeightPrecision::F32)?
+        .frozen(WeightPrecision::F32, cfg.diffusion.schedule.timesteps)?
         .cost_per_sample(cfg.horizon)?
         .0;
     let d = cfg.observation.latent_dim();

@@ -9,7 +9,7 @@
 use super::layers::keep_mask;
 use super::rng::Rng;
 use super::schedule::{Schedule, ScheduleConfig};
-use super::unet1d::TemporalUnet;
+use super::unet1d::{Conditioning, TemporalUnet};
 use candle_core::{DType, Device, Result, Tensor};
 use serde::{Deserialize, Serialize};
 
@@ -163,6 +163,28 @@ pub fn training_loss(
         .mean_all()
 }
 
+/// The condition of `sample`'s `B` plans, embedded once for all its steps: over `2B` rows under
+/// classifier-free guidance (conditional, then null — the null condition drops the skill only:
+/// both see the observation).
+fn embed_condition(
+    unet: &TemporalUnet,
+    cfg: &DiffusionConfig,
+    cond: &Tensor,
+    obs: &Tensor,
+) -> Result<Conditioning> {
+    let b = cond.dim(0)?;
+    let ones = Tensor::ones((b, 1), DType::F32, &Device::Cpu)?;
+    if cfg.guidance_weight == 1.0 {
+        return unet.conditioning(cond, &ones, obs);
+    }
+    let mask = Tensor::cat(&[&ones, &ones.zeros_like()?], 0)?;
+    unet.conditioning(
+        &Tensor::cat(&[cond, cond], 0)?,
+        &mask,
+        &Tensor::cat(&[obs, obs], 0)?,
+    )
+}
+
 /// The network's output (ε̂ or x̂₀) with classifier-free guidance, both passes in one forward
 /// of batch 2B (the combination is linear, so it applies to either parametrisation).
 fn guided_eps(
@@ -170,33 +192,15 @@ fn guided_eps(
     cfg: &DiffusionConfig,
     x: &Tensor,
     i: usize,
-    cond: &Tensor,
-    obs: &Tensor,
+    c: &Conditioning,
 ) -> Result<Tensor> {
     let b = x.dim(0)?;
     let w = cfg.guidance_weight;
     if w == 1.0 {
-        let t = Tensor::full(i as u32, b, &Device::Cpu)?;
-        return unet.forward(
-            x,
-            &t,
-            cond,
-            &Tensor::ones((b, 1), DType::F32, &Device::Cpu)?,
-            obs,
-        );
+        return unet.forward_conditioned(x, &Tensor::full(i as u32, b, &Device::Cpu)?, c);
     }
-    let x2 = Tensor::cat(&[x, x], 0)?;
     let t = Tensor::full(i as u32, 2 * b, &Device::Cpu)?;
-    let c2 = Tensor::cat(&[cond, cond], 0)?;
-    let m = Tensor::cat(
-        &[
-            Tensor::ones((b, 1), DType::F32, &Device::Cpu)?,
-            Tensor::zeros((b, 1), DType::F32, &Device::Cpu)?,
-        ],
-        0,
-    )?;
-    // The null condition drops the skill only: both passes see the observation.
-    let eps = unet.forward(&x2, &t, &c2, &m, &Tensor::cat(&[obs, obs], 0)?)?;
+    let eps = unet.forward_conditioned(&Tensor::cat(&[x, x], 0)?, &t, c)?;
     let (ec, eu) = (eps.narrow(0, 0, b)?, eps.narrow(0, b, b)?);
     // ε_u + w·(ε_c − ε_u) = w·ε_c + (1 − w)·ε_u
     (ec * w)? + (eu * (1.0 - w))?
@@ -209,10 +213,9 @@ fn denoised(
     schedule: &Schedule,
     x: &Tensor,
     i: usize,
-    cond: &Tensor,
-    obs: &Tensor,
+    c: &Conditioning,
 ) -> Result<Tensor> {
-    let out = guided_eps(unet, cfg, x, i, cond, obs)?;
+    let out = guided_eps(unet, cfg, x, i, c)?;
     let ab = schedule.alphas_cumprod[i];
     match cfg.prediction {
         Prediction::Epsilon => (x * (1.0 / ab).sqrt())? - (out * (1.0 / ab - 1.0).sqrt())?,
@@ -260,6 +263,7 @@ pub fn sample(
     } = den;
     let d = current.dim(1)?;
     let temp = cfg.noise_temperature;
+    let c = embed_condition(unet, cfg, cond, obs)?;
     let mut x = inpaint(&noise(rngs, horizon, d, temp)?, current)?;
     let clip = |x0: Tensor| {
         if cfg.clip_denoised {
@@ -272,7 +276,7 @@ pub fn sample(
         Sampler::Ddpm { .. } => {
             let idx = schedule.ddim_indices(sampler.steps(schedule.len()));
             for (j, &i) in idx.iter().enumerate() {
-                let x0 = clip(denoised(unet, cfg, schedule, &x, i, cond, obs)?)?;
+                let x0 = clip(denoised(unet, cfg, schedule, &x, i, &c)?)?;
                 let prev = idx.get(j + 1).copied();
                 let (c1, c2, log_var) = schedule.posterior(i, prev);
                 let mean = ((x0 * c1)? + (&x * c2)?)?;
@@ -288,7 +292,7 @@ pub fn sample(
             let idx = schedule.ddim_indices(steps);
             for (j, &i) in idx.iter().enumerate() {
                 let ab = schedule.alphas_cumprod[i];
-                let x0 = clip(denoised(unet, cfg, schedule, &x, i, cond, obs)?)?;
+                let x0 = clip(denoised(unet, cfg, schedule, &x, i, &c)?)?;
                 let ab_prev = idx.get(j + 1).map_or(1.0, |&p| schedule.alphas_cumprod[p]);
                 x = if ab_prev < 1.0 {
                     // ε re-derived from the clamped x̂₀ keeps the update on the data manifold.
@@ -406,7 +410,8 @@ mod tests {
         let ec = unet.forward(&x, &t, &cond, &ones, &obs)?;
         let eu = unet.forward(&x, &t, &cond, &ones.zeros_like()?, &obs)?;
         let want = (&eu + ((&ec - &eu)? * 1.2)?)?;
-        let got = guided_eps(&unet, &cfg, &x, 7, &cond, &obs)?;
+        let c = embed_condition(&unet, &cfg, &cond, &obs)?;
+        let got = guided_eps(&unet, &cfg, &x, 7, &c)?;
         let err = (got - want)?.abs()?.max_all()?.to_scalar::<f32>()?;
         assert!(err < 1e-5, "{err}");
         // The null condition ignores the skill entirely.

@@ -268,7 +268,7 @@ impl SkillDiffuser {
     /// see [`TemporalUnet::frozen`]). Training must not use the model afterwards.
     pub fn freeze_unet(&mut self, precision: WeightPrecision) -> Result<()> {
         if let Policy::Planner { unet, .. } = &mut self.policy {
-            *unet = unet.frozen(precision)?;
+            *unet = unet.frozen(precision, self.cfg.diffusion.schedule.timesteps)?;
         }
         Ok(())
     }

@@ -219,6 +219,19 @@ pub struct TemporalUnet {
     final_block: ConvBlock,
     final_conv: Conv,
     dim: usize,
+    /// Set on a frozen copy: `mish(time_mlp(sinusoidal(t)))` for every step `t`, `(T, dim)`.
+    time_table: Option<Tensor>,
+}
+
+/// What every denoising step of one plan reads besides the noisy plan and the step: `mish` of
+/// the skill's embedding (zero where masked) ⊕ of the observation's, and the observation itself
+/// (for `channels`). It does not change between steps, so sampling embeds it once.
+#[derive(Debug, Clone)]
+pub struct Conditioning {
+    /// `(B, dim or 2·dim)`.
+    emb: Tensor,
+    /// `(B, D)` or `(B, (1 + k)·D)`.
+    obs: Tensor,
 }
 
 impl TemporalUnet {
@@ -290,6 +303,7 @@ impl TemporalUnet {
             obs_mlp,
             observation: cfg.observation,
             dim,
+            time_table: None,
         })
     }
 
@@ -304,20 +318,54 @@ impl TemporalUnet {
         cond_mask: &Tensor,
         obs: &Tensor,
     ) -> Result<Tensor> {
-        // 1. embeddings: time ⊕ masked Λ(z) (⊕ the latent's embedding)
-        let t_emb = self.time_mlp.forward(&sinusoidal_embedding(t, self.dim)?)?;
-        let c_emb = self.cond_mlp.forward(cond)?.broadcast_mul(cond_mask)?;
-        let mut parts = vec![t_emb, c_emb];
+        self.forward_conditioned(x, t, &self.conditioning(cond, cond_mask, obs)?)
+    }
+
+    /// The step-independent part of [`forward`](Self::forward)'s inputs, embedded.
+    pub fn conditioning(
+        &self,
+        cond: &Tensor,
+        cond_mask: &Tensor,
+        obs: &Tensor,
+    ) -> Result<Conditioning> {
+        let mut parts = vec![self.cond_mlp.forward(cond)?.broadcast_mul(cond_mask)?];
         if let Some(mlp) = &self.obs_mlp {
             parts.push(mlp.forward(obs)?);
         }
-        // Every residual block reads mish(emb): computed once here.
-        let emb = mish(&Tensor::cat(&parts, D::Minus1)?)?; // (B, 2·dim or 3·dim)
+        Ok(Conditioning {
+            emb: mish(&Tensor::cat(&parts, D::Minus1)?)?,
+            obs: obs.clone(),
+        })
+    }
+
+    /// `mish` of the time embedding, `t (B,)` → `(B, dim)`: looked up where frozen.
+    fn time_embedding(&self, t: &Tensor) -> Result<Tensor> {
+        match &self.time_table {
+            Some(table) => table.index_select(t, 0),
+            None => mish(&self.time_mlp.forward(&sinusoidal_embedding(t, self.dim)?)?),
+        }
+    }
+
+    /// `mish` of the time embedding of every step `0 .. timesteps`, `(timesteps, dim)`: one row
+    /// at a time, so that each row is computed as planning would compute it (a product of more
+    /// rows may round differently).
+    fn time_table(&self, timesteps: usize) -> Result<Tensor> {
+        let rows = (0..timesteps as u32)
+            .map(|t| self.time_embedding(&Tensor::new(&[t], &candle_core::Device::Cpu)?))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Tensor::cat(&rows, 0)?.detach())
+    }
+
+    /// [`forward`](Self::forward) with the condition embedded by [`conditioning`](Self::conditioning).
+    pub fn forward_conditioned(&self, x: &Tensor, t: &Tensor, c: &Conditioning) -> Result<Tensor> {
+        // 1. embeddings: every residual block reads mish(time ⊕ masked Λ(z) ⊕ the latent's), and
+        // mish is element-wise, so its parts are computed apart.
+        let emb = Tensor::cat(&[&self.time_embedding(t)?, &c.emb], D::Minus1)?; // (B, 2·dim or 3·dim)
         // 2. down path, keeping skips
         let mut h = match self.observation {
             ObservationInput::Channels => {
                 let (b, l, d) = x.dims3()?;
-                let repeated = obs.unsqueeze(1)?.broadcast_as((b, l, d))?;
+                let repeated = c.obs.unsqueeze(1)?.broadcast_as((b, l, d))?;
                 Tensor::cat(&[x, &repeated], 2)? // (B, H, 2D)
             }
             ObservationInput::None | ObservationInput::Embedding => x.clone(), // (B, H, D)
@@ -352,8 +400,9 @@ impl TemporalUnet {
     }
 
     /// A forward-only copy for planning: convolutions over packed weights (a snapshot of the
-    /// current values, in `precision`), GroupNorm → Mish fused. No gradient flows through it.
-    pub fn frozen(&self, precision: WeightPrecision) -> Result<Self> {
+    /// current values, in `precision`), GroupNorm → Mish fused, the time embedding of each of
+    /// the `timesteps` steps tabulated. No gradient flows through it.
+    pub fn frozen(&self, precision: WeightPrecision, timesteps: usize) -> Result<Self> {
         let down = |l: &DownLevel| -> Result<DownLevel> {
             Ok(DownLevel {
                 res1: l.res1.frozen(precision)?,
@@ -380,6 +429,7 @@ impl TemporalUnet {
             final_block: self.final_block.frozen(precision)?,
             final_conv: self.final_conv.frozen(precision)?,
             dim: self.dim,
+            time_table: Some(self.time_table(timesteps)?),
         })
     }
 

@@ -53,14 +53,14 @@ fn frozen_matches(observation: ObservationInput) -> Result<()> {
     let want = unet.forward(&x, &t, &z, &m, &obs)?;
     let scale = want.abs()?.max_all()?.to_scalar::<f32>()?;
     for (precision, tol) in [(WeightPrecision::F32, 1e-4), (WeightPrecision::Bf16, 2e-2)] {
-        let got = unet.frozen(precision)?.forward(&x, &t, &z, &m, &obs)?;
+        let got = unet.frozen(precision, 200)?.forward(&x, &t, &z, &m, &obs)?;
         let err = (got - &want)?.abs()?.max_all()?.to_scalar::<f32>()?;
         assert!(
             err <= tol * scale,
             "{observation:?} {precision:?}: max error {err} (output scale {scale})"
         );
     }
-    let (macs, bytes) = unet.frozen(WeightPrecision::F32)?.cost_per_sample(8)?;
+    let (macs, bytes) = unet.frozen(WeightPrecision::F32, 200)?.cost_per_sample(8)?;
     assert!(
         macs > 0 && bytes > 4 * store.count(&[""]) / 2,
         "{macs} {bytes}"
