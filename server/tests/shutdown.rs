@@ -7,10 +7,10 @@ use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-/// A model whose DDPM-200 replan takes a noticeable fraction of a second (weights barely trained:
+/// A model whose DDPM-200 replan takes about half a second (U-Net dim 64; weights barely trained:
 /// only the time matters here).
 fn slow_checkpoint(dir: &std::path::Path) -> std::path::PathBuf {
-    let config = r#"{"model": {"unet": {"dim": 32}, "skill_predictor": {"dim": 32, "mlp_dim": 64, "skill_dim": 32}},
+    let config = r#"{"model": {"unet": {"dim": 64}, "skill_predictor": {"dim": 32, "mlp_dim": 64, "skill_dim": 32}},
                      "training": {"steps": 2, "batch_size": 4, "checkpoint_every": 0}}"#;
     common::train_left_right(dir, "slow", config, 2, 10)
 }
