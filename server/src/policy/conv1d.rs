@@ -120,11 +120,11 @@ impl Conv {
         stride: usize,
     ) -> Result<Tensor> {
         let live = self.live_taps(xs.dim(1)?, stride)?;
-        let xs = xs.pad_with_zeros(1, self.pad.0, self.pad.1)?.contiguous()?;
-        xs.apply_op1_no_bwd(&PackedConv {
+        xs.contiguous()?.apply_op1_no_bwd(&PackedConv {
             packed: packed.clone(),
             kernel: self.k,
             stride,
+            pad: self.pad,
             live,
         })
     }

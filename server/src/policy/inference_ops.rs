@@ -9,6 +9,7 @@
 use super::packed::PackedMatrix;
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, bail};
 use rayon::prelude::*;
+use std::borrow::Cow;
 use std::sync::Arc;
 
 /// The smallest GroupNorm → Mish input worth spreading over threads.
@@ -24,13 +25,15 @@ fn contiguous_f32<'a>(op: &str, storage: &'a CpuStorage, layout: &Layout) -> Res
     Ok(&data[start..end])
 }
 
-/// `(B, L_pad, C_in)` (already zero-padded) → `(B, (L_pad − k) / stride + 1, C_out)`.
+/// `(B, L, C_in)` → `(B, (L + pad − k) / stride + 1, C_out)`, zero-padded by `pad` along L.
 #[derive(Debug, Clone)]
 pub struct PackedConv {
     /// The `(k·C_in, C_out)` weight, tap-major, and the bias.
     pub packed: Arc<PackedMatrix>,
     pub kernel: usize,
     pub stride: usize,
+    /// Zero rows before and after the input.
+    pub pad: (usize, usize),
     /// The taps that meet the (unpadded) input; the others read only padding and are skipped.
     pub live: std::ops::Range<usize>,
 }
@@ -42,7 +45,19 @@ impl CustomOp1 for PackedConv {
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = contiguous_f32(self.name(), storage, layout)?;
-        let (b, l_pad, c) = layout.shape().dims3()?;
+        let (b, l, c) = layout.shape().dims3()?;
+        // One copy into a zero-padded buffer (none without padding); the product addresses it.
+        let (p0, p1) = self.pad;
+        let l_pad = l + p0 + p1;
+        let x: Cow<[f32]> = if p0 + p1 == 0 {
+            Cow::Borrowed(x)
+        } else {
+            let mut buf = vec![0f32; b * l_pad * c];
+            for (dst, src) in buf.chunks_exact_mut(l_pad * c).zip(x.chunks_exact(l * c)) {
+                dst[p0 * c..(p0 + l) * c].copy_from_slice(src);
+            }
+            Cow::Owned(buf)
+        };
         let (rows_k, n) = self.packed.dims();
         if rows_k != self.kernel * c || l_pad < self.kernel {
             bail!(
@@ -57,7 +72,7 @@ impl CustomOp1 for PackedConv {
             .collect();
         let mut out = vec![0f32; b * l_out * n];
         let depth = self.live.start * c..self.live.end * c;
-        self.packed.matmul_over(x, &rows, depth, &mut out);
+        self.packed.matmul_over(&x, &rows, depth, &mut out);
         Ok((CpuStorage::F32(out), Shape::from((b, l_out, n))))
     }
 }

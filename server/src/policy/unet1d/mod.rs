@@ -11,7 +11,6 @@
 
 use super::conv1d::{Conv, ConvBlock};
 use super::layers::{Mlp2, mish};
-use super::packed::WeightPrecision;
 use super::train_ops::AddOverRowsOp;
 use candle_core::{D, DType, Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
@@ -101,8 +100,6 @@ struct ResidualBlock {
     block1: ConvBlock,
     block2: ConvBlock,
     emb_proj: Linear,
-    /// Set on a frozen copy: `emb_proj` over packed weights.
-    emb_packed: Option<Conv>,
     residual: Option<Conv>,
 }
 
@@ -123,20 +120,16 @@ impl ResidualBlock {
             block1: ConvBlock::new(c_in, c_out, cfg.kernel_size, cfg.groups, vb.pp("block1"))?,
             block2: ConvBlock::new(c_out, c_out, cfg.kernel_size, cfg.groups, vb.pp("block2"))?,
             emb_proj: candle_nn::linear(emb_dim, c_out, vb.pp("emb_proj"))?,
-            emb_packed: None,
             residual,
         })
     }
 
-    /// `xs (B, L, C_in)`, `emb_act = mish(emb) (B, E)` → `(B, L, C_out)`.
-    fn forward(&self, xs: &Tensor, emb_act: &Tensor) -> Result<Tensor> {
-        let e = match &self.emb_packed {
-            Some(packed) => packed.forward(&emb_act.unsqueeze(1)?)?.squeeze(1)?,
-            None => self.emb_proj.forward(emb_act)?,
-        }; // (B, C_out), added at every position
+    /// `xs (B, L, C_in)`, `e = W·mish(emb) (B, C_out)` (its [`project`](Self::project)ion, added
+    /// at every position) → `(B, L, C_out)`.
+    fn forward(&self, xs: &Tensor, e: &Tensor) -> Result<Tensor> {
         let h = self
             .block2
-            .forward(&self.block1.forward(xs)?.apply_op2(&e, AddOverRowsOp)?)?;
+            .forward(&self.block1.forward(xs)?.apply_op2(e, AddOverRowsOp)?)?;
         let r = match &self.residual {
             Some(conv) => conv.forward(xs)?,
             None => xs.clone(),
@@ -144,32 +137,9 @@ impl ResidualBlock {
         h + r
     }
 
-    fn frozen(&self, precision: WeightPrecision) -> Result<Self> {
-        Ok(Self {
-            block1: self.block1.frozen(precision)?,
-            block2: self.block2.frozen(precision)?,
-            emb_proj: self.emb_proj.clone(),
-            emb_packed: Some(Conv::frozen_linear(&self.emb_proj, precision)?),
-            residual: self
-                .residual
-                .as_ref()
-                .map(|r| r.frozen(precision))
-                .transpose()?,
-        })
-    }
-
-    /// Multiply-adds per sample at sequence length `l`, and bytes of weights a frozen forward reads.
-    fn cost(&self, l: usize) -> Result<(usize, usize)> {
-        let mut total = (
-            self.emb_proj.weight().elem_count(),
-            self.emb_packed.as_ref().map_or(0, |c| c.packed_bytes()),
-        );
-        let convs = [Some(self.block1.conv()), Some(self.block2.conv())];
-        for conv in convs.into_iter().chain([self.residual.as_ref()]).flatten() {
-            let (macs, bytes) = conv.cost(l, 1)?;
-            total = (total.0 + macs, total.1 + bytes);
-        }
-        Ok(total)
+    /// `W·mish(emb)`: `emb_act (B, E)` → `(B, C_out)`.
+    fn project(&self, emb_act: &Tensor) -> Result<Tensor> {
+        self.emb_proj.forward(emb_act)
     }
 }
 
@@ -221,6 +191,9 @@ pub struct TemporalUnet {
     dim: usize,
     /// Set on a frozen copy: `mish(time_mlp(sinusoidal(t)))` for every step `t`, `(T, dim)`.
     time_table: Option<Tensor>,
+    /// Set on a frozen copy: every residual block's embedding projection, in forward order, as
+    /// one `(E, Σ C_out)` product over packed weights — all read the same embedding.
+    emb_projection: Option<Conv>,
 }
 
 /// What every denoising step of one plan reads besides the noisy plan and the step: `mish` of
@@ -304,6 +277,7 @@ impl TemporalUnet {
             observation: cfg.observation,
             dim,
             time_table: None,
+            emb_projection: None,
         })
     }
 
@@ -346,14 +320,31 @@ impl TemporalUnet {
         }
     }
 
-    /// `mish` of the time embedding of every step `0 .. timesteps`, `(timesteps, dim)`: one row
-    /// at a time, so that each row is computed as planning would compute it (a product of more
-    /// rows may round differently).
-    fn time_table(&self, timesteps: usize) -> Result<Tensor> {
-        let rows = (0..timesteps as u32)
-            .map(|t| self.time_embedding(&Tensor::new(&[t], &candle_core::Device::Cpu)?))
-            .collect::<Result<Vec<_>>>()?;
-        Ok(Tensor::cat(&rows, 0)?.detach())
+    /// The residual blocks in the order a forward visits them.
+    fn blocks(&self) -> Vec<&ResidualBlock> {
+        let down = self.downs.iter().flat_map(|l| [&l.res1, &l.res2]);
+        let up = self.ups.iter().flat_map(|l| [&l.res1, &l.res2]);
+        down.chain([&self.mid1, &self.mid2]).chain(up).collect()
+    }
+
+    /// Where frozen, every block's projection of `emb (B, E)` from one product, in
+    /// [`blocks`](Self::blocks) order (each output column is computed as its block's own
+    /// product would compute it); `None` where each block projects for itself.
+    fn joint_projections(&self, emb: &Tensor) -> Result<Option<Vec<Tensor>>> {
+        let Some(joint) = &self.emb_projection else {
+            return Ok(None);
+        };
+        let all = joint.forward(&emb.unsqueeze(1)?)?.squeeze(1)?; // (B, Σ C_out)
+        let mut start = 0;
+        self.blocks()
+            .iter()
+            .map(|b| {
+                let c = b.emb_proj.weight().dim(0)?;
+                start += c;
+                all.narrow(1, start - c, c)?.contiguous()
+            })
+            .collect::<Result<_>>()
+            .map(Some)
     }
 
     /// [`forward`](Self::forward) with the condition embedded by [`conditioning`](Self::conditioning).
@@ -370,21 +361,32 @@ impl TemporalUnet {
             }
             ObservationInput::None | ObservationInput::Embedding => x.clone(), // (B, H, D)
         }; // channels last throughout
+        let mut joint = self.joint_projections(&emb)?.map(Vec::into_iter);
+        let mut e = |block: &ResidualBlock| match &mut joint {
+            Some(all) => Ok(all.next().expect("one projection per block: this is a bug")),
+            None => block.project(&emb),
+        };
         let mut skips = Vec::with_capacity(self.downs.len());
         for level in &self.downs {
-            h = level.res2.forward(&level.res1.forward(&h, &emb)?, &emb)?;
+            h = level
+                .res2
+                .forward(&level.res1.forward(&h, &e(&level.res1)?)?, &e(&level.res2)?)?;
             skips.push(h.clone());
             if let Some(down) = &level.down {
                 h = down.forward_stride2(&h)?;
             }
         }
         // 3. middle
-        h = self.mid2.forward(&self.mid1.forward(&h, &emb)?, &emb)?;
+        h = self
+            .mid2
+            .forward(&self.mid1.forward(&h, &e(&self.mid1)?)?, &e(&self.mid2)?)?;
         // 4. up path (the finest skip is unused, as in Diffuser)
         for level in &self.ups {
             let skip = skips.pop().expect("one skip per level: this is a bug");
             h = Tensor::cat(&[&h, &skip], 2)?;
-            h = level.res2.forward(&level.res1.forward(&h, &emb)?, &emb)?;
+            h = level
+                .res2
+                .forward(&level.res1.forward(&h, &e(&level.res1)?)?, &e(&level.res2)?)?;
             if let Some(up) = &level.up {
                 // nearest-neighbour ×2 along L, then a k3 conv
                 let (b, l, c) = h.dims3()?;
@@ -398,75 +400,9 @@ impl TemporalUnet {
         // 5. output
         self.final_conv.forward(&self.final_block.forward(&h)?)
     }
-
-    /// A forward-only copy for planning: convolutions over packed weights (a snapshot of the
-    /// current values, in `precision`), GroupNorm → Mish fused, the time embedding of each of
-    /// the `timesteps` steps tabulated. No gradient flows through it.
-    pub fn frozen(&self, precision: WeightPrecision, timesteps: usize) -> Result<Self> {
-        let down = |l: &DownLevel| -> Result<DownLevel> {
-            Ok(DownLevel {
-                res1: l.res1.frozen(precision)?,
-                res2: l.res2.frozen(precision)?,
-                down: l.down.as_ref().map(|c| c.frozen(precision)).transpose()?,
-            })
-        };
-        let up = |l: &UpLevel| -> Result<UpLevel> {
-            Ok(UpLevel {
-                res1: l.res1.frozen(precision)?,
-                res2: l.res2.frozen(precision)?,
-                up: l.up.as_ref().map(|c| c.frozen(precision)).transpose()?,
-            })
-        };
-        Ok(Self {
-            time_mlp: self.time_mlp.clone(),
-            cond_mlp: self.cond_mlp.clone(),
-            obs_mlp: self.obs_mlp.clone(),
-            observation: self.observation,
-            downs: self.downs.iter().map(down).collect::<Result<_>>()?,
-            mid1: self.mid1.frozen(precision)?,
-            mid2: self.mid2.frozen(precision)?,
-            ups: self.ups.iter().map(up).collect::<Result<_>>()?,
-            final_block: self.final_block.frozen(precision)?,
-            final_conv: self.final_conv.frozen(precision)?,
-            dim: self.dim,
-            time_table: Some(self.time_table(timesteps)?),
-        })
-    }
-
-    /// Per forward of one sample over a `horizon`-long plan: multiply-adds in convolutions and
-    /// the blocks' embedding projections (the rest is negligible), and bytes of weights a frozen
-    /// forward streams whatever the batch (0 for the convolutions of an unfrozen network). Both
-    /// count only the taps that meet the input (`Conv::cost`): the others are not computed.
-    pub fn cost_per_sample(&self, horizon: usize) -> Result<(usize, usize)> {
-        let (mut macs, mut bytes) = (0, 0);
-        let mut add = |(m, b): (usize, usize)| {
-            macs += m;
-            bytes += b;
-        };
-        let mut l = horizon;
-        for level in &self.downs {
-            add(level.res1.cost(l)?);
-            add(level.res2.cost(l)?);
-            if let Some(down) = &level.down {
-                add(down.cost(l, 2)?);
-                l /= 2;
-            }
-        }
-        add(self.mid1.cost(l)?);
-        add(self.mid2.cost(l)?);
-        for level in &self.ups {
-            add(level.res1.cost(l)?);
-            add(level.res2.cost(l)?);
-            if let Some(up) = &level.up {
-                l *= 2;
-                add(up.cost(l, 1)?);
-            }
-        }
-        add(self.final_block.conv().cost(l, 1)?);
-        add(self.final_conv.cost(l, 1)?);
-        Ok((macs, bytes))
-    }
 }
+
+mod frozen;
 
 #[cfg(test)]
 mod tests;

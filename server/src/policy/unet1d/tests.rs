@@ -1,6 +1,7 @@
 //! The U-Net against the paper's size, its frozen twin, and finite differences.
 
 use super::*;
+use crate::policy::packed::WeightPrecision;
 use crate::policy::params::ParamStore;
 use candle_core::Device;
 
