@@ -46,9 +46,16 @@ impl CustomOp1 for PackedConv {
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = contiguous_f32(self.name(), storage, layout)?;
         let (b, l, c) = layout.shape().dims3()?;
-        // One copy into a zero-padded buffer (none without padding); the product addresses it.
         let (p0, p1) = self.pad;
         let l_pad = l + p0 + p1;
+        let (rows_k, n) = self.packed.dims();
+        if rows_k != self.kernel * c || l_pad < self.kernel {
+            bail!(
+                "packed-conv1d: input (B, {l} + padding {p0} + {p1}, {c}) does not fit a k={} weight of {rows_k} rows",
+                self.kernel
+            )
+        }
+        // One copy into a zero-padded buffer (none without padding); the product addresses it.
         let x: Cow<[f32]> = if p0 + p1 == 0 {
             Cow::Borrowed(x)
         } else {
@@ -58,13 +65,6 @@ impl CustomOp1 for PackedConv {
             }
             Cow::Owned(buf)
         };
-        let (rows_k, n) = self.packed.dims();
-        if rows_k != self.kernel * c || l_pad < self.kernel {
-            bail!(
-                "packed-conv1d: input (B, {l_pad}, {c}) does not fit a k={} weight of {rows_k} rows",
-                self.kernel
-            )
-        }
         let l_out = (l_pad - self.kernel) / self.stride + 1;
         // Patch row (b, l) is `kernel` consecutive input rows: contiguous, so im2col is free.
         let rows: Vec<usize> = (0..b)
