@@ -9,7 +9,7 @@
 use super::packed::PackedMatrix;
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, bail};
 use rayon::prelude::*;
-use std::borrow::Cow;
+use std::cell::Cell;
 use std::sync::Arc;
 
 /// The smallest GroupNorm → Mish input worth spreading over threads.
@@ -23,6 +23,12 @@ fn contiguous_f32<'a>(op: &str, storage: &'a CpuStorage, layout: &Layout) -> Res
         bail!("{op}: expects a contiguous input")
     };
     Ok(&data[start..end])
+}
+
+thread_local! {
+    /// The zero-padded input of this thread's last [`PackedConv`] (taken while in use, so a
+    /// convolution run by a nested rayon job on the same thread starts a buffer of its own).
+    static PADDED: Cell<Vec<f32>> = const { Cell::new(Vec::new()) };
 }
 
 /// `(B, L, C_in)` → `(B, (L + pad − k) / stride + 1, C_out)`, zero-padded by `pad` along L.
@@ -56,14 +62,20 @@ impl CustomOp1 for PackedConv {
             )
         }
         // One copy into a zero-padded buffer (none without padding); the product addresses it.
-        let x: Cow<[f32]> = if p0 + p1 == 0 {
-            Cow::Borrowed(x)
+        // The buffer is this thread's, reused from the last convolution: it is still in cache
+        // and needs no allocation, and each element is written once (a fresh `vec![0; ..]` was
+        // zeroed by the allocator first: 1% of a batch-1 replan).
+        let mut padded = PADDED.take();
+        let x = if p0 + p1 == 0 {
+            x
         } else {
-            let mut buf = vec![0f32; b * l_pad * c];
-            for (dst, src) in buf.chunks_exact_mut(l_pad * c).zip(x.chunks_exact(l * c)) {
-                dst[p0 * c..(p0 + l) * c].copy_from_slice(src);
+            padded.clear();
+            for sample in x.chunks_exact(l * c) {
+                padded.resize(padded.len() + p0 * c, 0.0);
+                padded.extend_from_slice(sample);
+                padded.resize(padded.len() + p1 * c, 0.0);
             }
-            Cow::Owned(buf)
+            &padded
         };
         let l_out = (l_pad - self.kernel) / self.stride + 1;
         // Patch row (b, l) is `kernel` consecutive input rows: contiguous, so im2col is free.
@@ -72,7 +84,8 @@ impl CustomOp1 for PackedConv {
             .collect();
         let mut out = vec![0f32; b * l_out * n];
         let depth = self.live.start * c..self.live.end * c;
-        self.packed.matmul_over(&x, &rows, depth, &mut out);
+        self.packed.matmul_over(x, &rows, depth, &mut out);
+        PADDED.set(padded);
         Ok((CpuStorage::F32(out), Shape::from((b, l_out, n))))
     }
 }

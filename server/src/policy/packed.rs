@@ -17,6 +17,7 @@
 use super::inference_ops::Simd;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use std::marker::PhantomData;
 use std::ops::Range;
 use tile::{Feed, Prefetch, Tile, Weight, passes};
 
@@ -158,61 +159,55 @@ impl PackedMatrix {
         assert!(row_starts.iter().all(|&s| s + k <= a.len()), "row out of A");
         assert_eq!(out.len(), m * n, "out is not M×N");
         let np = n.div_ceil(NR);
+        if np * NR != n {
+            // Whole panels accumulate in place; a ragged N goes through a padded buffer.
+            let mut padded = vec![0f32; m * np * NR];
+            self.whole_panels(a, row_starts, depth, &mut padded);
+            for (dst, src) in out.chunks_exact_mut(n).zip(padded.chunks_exact(np * NR)) {
+                dst.copy_from_slice(&src[..n]);
+            }
+            return;
+        }
+        self.whole_panels(a, row_starts, depth, out)
+    }
+
+    /// [`Self::matmul_over`] into `out (M, panels·NR)`: on this thread, or with the panels
+    /// shared between the pool's threads, each writing its columns of `out` in place.
+    fn whole_panels(&self, a: &[f32], row_starts: &[usize], depth: Range<usize>, out: &mut [f32]) {
+        let (n, m) = (self.n, row_starts.len());
+        let np = n.div_ceil(NR);
+        debug_assert_eq!(out.len(), m * np * NR);
         let simd = Simd::detect();
         let threads = rayon::current_num_threads().min(np);
-        let run = |panels: Range<usize>, c: &mut [f32]| {
+        let c = Dest::new(out, np * NR);
+        let run = |panels: Range<usize>| {
+            let c = c.at(0, panels.start * NR);
             self.panels_into(a, row_starts, depth.clone(), panels, c, simd)
         };
         let streamed = depth.len() * np * NR * self.weight_bytes();
         if threads > 1
             && (m * depth.len() * n >= PARALLEL_MIN_MACS || streamed >= PARALLEL_MIN_BYTES)
         {
-            let shares: Vec<_> = (0..threads)
-                .map(|t| np * t / threads..np * (t + 1) / threads)
-                .collect();
-            let parts: Vec<Vec<f32>> = shares
-                .par_iter()
-                .map(|panels| {
-                    let mut c = vec![0f32; m * panels.len() * NR];
-                    run(panels.clone(), &mut c);
-                    c
-                })
-                .collect();
-            for (panels, c) in shares.iter().zip(&parts) {
-                let width = panels.len() * NR;
-                let j0 = panels.start * NR;
-                let cols = width.min(n - j0);
-                for (dst, src) in out.chunks_exact_mut(n).zip(c.chunks_exact(width)) {
-                    dst[j0..j0 + cols].copy_from_slice(&src[..cols]);
-                }
-            }
-            return;
-        }
-        if np * NR == n {
-            run(0..np, out);
+            (0..threads)
+                .into_par_iter()
+                .for_each(|t| run(np * t / threads..np * (t + 1) / threads));
         } else {
-            // Whole panels accumulate in place; a ragged N goes through a padded buffer.
-            let mut padded = vec![0f32; m * np * NR];
-            run(0..np, &mut padded);
-            for (dst, src) in out.chunks_exact_mut(n).zip(padded.chunks_exact(np * NR)) {
-                dst.copy_from_slice(&src[..n]);
-            }
+            run(0..np)
         }
     }
 
-    /// Columns of `panels` into `c (M, panels·NR)`, its column 0 at the first panel's, summed
-    /// over the rows `depth` of W.
+    /// Columns of `panels` into `c`, its column 0 at the first panel's, summed over the rows
+    /// `depth` of W.
     fn panels_into(
         &self,
         a: &[f32],
         row_starts: &[usize],
         depth: Range<usize>,
         panels: Range<usize>,
-        c: &mut [f32],
+        c: Dest<'_>,
         simd: Simd,
     ) {
         let m = row_starts.len();
-        let ldc = panels.len() * NR;
         let mut blocks = self.blocks(&depth, &panels).peekable();
         // With few rows, every tile re-reads the block from L1 after the first brought it from
         // memory; while they do, the next block is prefetched into L2, a slice per pass, so the
@@ -239,8 +234,7 @@ impl PackedMatrix {
                     rows,
                     kb: block.rows.start,
                     kc: block.rows.len(),
-                    c: &mut c[mb * ldc + (block.panel - panels.start) * NR..],
-                    ldc,
+                    c: c.at(mb, (block.panel - panels.start) * NR),
                     bias: (block.rows.start == depth.start)
                         .then(|| &self.bias[block.panel * NR..(block.panel + 1) * NR]),
                     feed: if stream {
@@ -298,6 +292,51 @@ impl PackedMatrix {
             Panels::F32(w) => w[b.halves[0]..].as_ptr() as *const i8,
             Panels::Bf16(w) => w[b.halves[0]..].as_ptr() as *const i8,
         }
+    }
+}
+
+/// C `(M, ldc)` as the tiles write it: from a tile's top-left corner, `len` elements. A pointer
+/// rather than a slice because the threads of one product write disjoint panels of the same rows
+/// (`PackedMatrix::whole_panels`); a tile writes its `NR` columns of each of its rows and no more.
+#[derive(Clone, Copy)]
+pub(super) struct Dest<'a> {
+    ptr: *mut f32,
+    len: usize,
+    pub(super) ldc: usize,
+    out: PhantomData<&'a mut [f32]>,
+}
+
+// SAFETY: a `Dest` is shared only between the threads of one product, which write disjoint
+// panels of it, and it does not outlive the `&mut` it was made from.
+unsafe impl Send for Dest<'_> {}
+// SAFETY: as for `Send`.
+unsafe impl Sync for Dest<'_> {}
+
+impl<'a> Dest<'a> {
+    fn new(out: &'a mut [f32], ldc: usize) -> Self {
+        Dest {
+            ptr: out.as_mut_ptr(),
+            len: out.len(),
+            ldc,
+            out: PhantomData,
+        }
+    }
+
+    /// From row `row`, column `col`.
+    fn at(self, row: usize, col: usize) -> Self {
+        let offset = row * self.ldc + col;
+        assert!(offset <= self.len, "tile out of C");
+        Dest {
+            // SAFETY: `offset ≤ len`, inside (or one past) the slice this was made from.
+            ptr: unsafe { self.ptr.add(offset) },
+            len: self.len - offset,
+            ..self
+        }
+    }
+
+    /// The first element of the tile and how many from there are C's.
+    pub(super) fn raw(self) -> (*mut f32, usize) {
+        (self.ptr, self.len)
     }
 }
 

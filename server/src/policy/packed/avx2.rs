@@ -54,12 +54,12 @@ unsafe fn half_tile<const R: usize, const STREAM: bool, W: Weight>(
     // the prefetches use `wrapping_add` and never dereference.
     unsafe {
         let col = 16 * half;
-        let c = t.c.as_mut_ptr().add(r0 * t.ldc + col);
+        let (c, ldc) = (t.c.raw().0.add(r0 * t.c.ldc + col), t.c.ldc);
         let mut acc = [[_mm256_setzero_ps(); 2]; R];
         for (r, acc) in acc.iter_mut().enumerate() {
             let src = match t.bias {
                 Some(b) => b.as_ptr().add(col),
-                None => c.add(r * t.ldc) as *const f32,
+                None => c.add(r * ldc) as *const f32,
             };
             acc[0] = _mm256_loadu_ps(src);
             acc[1] = _mm256_loadu_ps(src.add(8));
@@ -94,8 +94,8 @@ unsafe fn half_tile<const R: usize, const STREAM: bool, W: Weight>(
             }
         }
         for (r, acc) in acc.iter().enumerate() {
-            _mm256_storeu_ps(c.add(r * t.ldc), acc[0]);
-            _mm256_storeu_ps(c.add(r * t.ldc + 8), acc[1]);
+            _mm256_storeu_ps(c.add(r * ldc), acc[0]);
+            _mm256_storeu_ps(c.add(r * ldc + 8), acc[1]);
         }
     }
 }

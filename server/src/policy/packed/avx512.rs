@@ -27,19 +27,19 @@ unsafe fn load16<W: Weight>(p: *const W) -> __m512 {
 ///
 /// # Safety
 /// The CPU has AVX-512F; `t.rows.len() == R`; every `t.rows[r] + t.kb + t.kc ≤ t.a.len()`;
-/// `t.c` holds `(R − 1)·t.ldc + NR` elements (and `t.bias`, if any, `NR`); each half
+/// `t.c` holds `(R − 1)·t.c.ldc + NR` elements (and `t.bias`, if any, `NR`); each half
 /// panel of `w` holds `t.kc · HALF` weights. `Tile::run` and `PackedMatrix::matmul` assert all of these.
 #[target_feature(enable = "avx512f")]
 pub(super) unsafe fn tile<const R: usize, W: Weight>(t: &mut Tile<'_>, w: [&[W]; 2]) {
     // SAFETY: every pointer below stays inside A, C, the bias or W by the contract above;
     // the prefetches use `wrapping_add` and never dereference.
     unsafe {
-        let c = t.c.as_mut_ptr();
+        let (c, ldc) = (t.c.raw().0, t.c.ldc);
         let mut acc = [[_mm512_setzero_ps(); 2]; R];
         for (r, acc) in acc.iter_mut().enumerate() {
             let src = match t.bias {
                 Some(b) => b.as_ptr(),
-                None => c.add(r * t.ldc) as *const f32,
+                None => c.add(r * ldc) as *const f32,
             };
             acc[0] = _mm512_loadu_ps(src);
             acc[1] = _mm512_loadu_ps(src.add(16));
@@ -63,8 +63,8 @@ pub(super) unsafe fn tile<const R: usize, W: Weight>(t: &mut Tile<'_>, w: [&[W];
             }
         }
         for (r, acc) in acc.iter().enumerate() {
-            _mm512_storeu_ps(c.add(r * t.ldc), acc[0]);
-            _mm512_storeu_ps(c.add(r * t.ldc + 16), acc[1]);
+            _mm512_storeu_ps(c.add(r * ldc), acc[0]);
+            _mm512_storeu_ps(c.add(r * ldc + 16), acc[1]);
         }
     }
 }

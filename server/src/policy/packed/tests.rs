@@ -64,8 +64,7 @@ fn tiles_with(simd: Simd, feed: Feed) -> Vec<f32> {
             rows: &rows,
             kb,
             kc,
-            c: &mut c,
-            ldc: NR,
+            c: Dest::new(&mut c, NR),
             bias: (kb == 0).then(|| &packed.bias[..NR]),
             feed,
         };
@@ -111,28 +110,34 @@ fn the_intrinsics_and_portable_tiles_agree() {
 #[test]
 fn two_threads_give_the_one_thread_result_bit_for_bit() {
     let mut rng = Rng::new(3);
-    // Five panels (a ragged last one) split 2 + 3, above the parallel threshold.
-    let (m, k, n) = (40, 520, 150);
-    assert!(m * k * n >= PARALLEL_MIN_MACS);
-    let a = rng.normal_vec(m * k);
-    let rows: Vec<usize> = (0..m).map(|r| r * k).collect();
-    let packed = PackedMatrix::new(
-        &rng.normal_vec(k * n),
-        &rng.normal_vec(n),
-        k,
-        n,
-        WeightPrecision::F32,
-    );
-    let with_threads = |n_threads| {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(n_threads)
-            .build()
-            .unwrap();
-        let mut out = vec![0f32; m * n];
-        pool.install(|| packed.matmul(&a, &rows, &mut out));
-        out
-    };
-    assert_eq!(with_threads(1), with_threads(2));
+    // Five panels split 2 + 3, above the parallel threshold: a ragged last panel (through a
+    // padded buffer) and whole ones (each thread writing its columns of the output in place).
+    for n in [150, 160] {
+        let (m, k) = (40, 520);
+        assert!(m * k * n >= PARALLEL_MIN_MACS);
+        let a = rng.normal_vec(m * k);
+        let rows: Vec<usize> = (0..m).map(|r| r * k).collect();
+        let (w, b) = (rng.normal_vec(k * n), rng.normal_vec(n));
+        let packed = PackedMatrix::new(&w, &b, k, n, WeightPrecision::F32);
+        let with_threads = |n_threads| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(n_threads)
+                .build()
+                .unwrap();
+            let mut out = vec![f32::NAN; m * n];
+            pool.install(|| packed.matmul(&a, &rows, &mut out));
+            out
+        };
+        let two = with_threads(2);
+        assert_eq!(with_threads(1), two, "N = {n}");
+        let want = naive(&a, &rows, &w, &b, k, n);
+        let err = two
+            .iter()
+            .zip(&want)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max);
+        assert!(err < 1e-3, "N = {n}: max error {err}");
+    }
 }
 
 #[test]

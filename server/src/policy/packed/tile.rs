@@ -2,7 +2,7 @@
 //! CPU's vector unit (AVX-512F, AVX2 + FMA) or portable loops — and the prefetch of the block
 //! after it.
 
-use super::{HALF, MR, NR, Simd, from_bf16};
+use super::{Dest, HALF, MR, NR, Simd, from_bf16};
 #[cfg(target_arch = "x86_64")]
 use super::{avx2, avx512};
 
@@ -88,9 +88,8 @@ pub(super) struct Tile<'a> {
     /// The first column of A (row of W) this tile reads, and how many it reads.
     pub(super) kb: usize,
     pub(super) kc: usize,
-    /// C from this tile's top-left corner, row stride `ldc`.
-    pub(super) c: &'a mut [f32],
-    pub(super) ldc: usize,
+    /// C from this tile's top-left corner.
+    pub(super) c: Dest<'a>,
     /// `Some(bias)` on the depth range's first block (C starts at the bias), `None` after (C
     /// accumulates).
     pub(super) bias: Option<&'a [f32]>,
@@ -104,8 +103,9 @@ impl Tile<'_> {
     pub(super) fn run<W: Weight>(mut self, w: [&[W]; 2], simd: Simd) {
         // What the kernel reads and writes, checked here (once per tile, not per element):
         // `matmul` asserted that every row of A holds K values; these bound C and W.
+        let (_, c_len) = self.c.raw();
         assert!(
-            self.rows.len() <= MR && self.c.len() >= (self.rows.len() - 1) * self.ldc + NR,
+            self.rows.len() <= MR && c_len >= (self.rows.len() - 1) * self.c.ldc + NR,
             "tile out of C"
         );
         assert!(
@@ -166,19 +166,23 @@ impl Tile<'_> {
 
     /// The same arithmetic without intrinsics (any CPU; also the reference the tests compare to).
     fn portable<W: Weight>(self, w: [&[W]; 2]) {
+        let (c, _) = self.c.raw();
         for (r, &start) in self.rows.iter().enumerate() {
+            // SAFETY: `run` asserted that this tile's rows lie in C; only this tile touches
+            // these `NR` elements of row `r` (the threads of a product write disjoint panels).
+            let c = unsafe { std::slice::from_raw_parts_mut(c.add(r * self.c.ldc), NR) };
             let a = &self.a[start + self.kb..start + self.kb + self.kc];
             let mut acc = [0f32; NR];
             match self.bias {
                 Some(b) => acc.copy_from_slice(b),
-                None => acc.copy_from_slice(&self.c[r * self.ldc..r * self.ldc + NR]),
+                None => acc.copy_from_slice(c),
             }
             for (kk, &x) in a.iter().enumerate() {
                 for (j, acc) in acc.iter_mut().enumerate() {
                     *acc += x * w[j / HALF][kk * HALF + j % HALF].value();
                 }
             }
-            self.c[r * self.ldc..r * self.ldc + NR].copy_from_slice(&acc);
+            c.copy_from_slice(&acc);
         }
     }
 }
