@@ -163,12 +163,18 @@ fn group_norm_mish(op: &GroupNormMish, sample: &[f32], dst: &mut [f32], c: usize
     let cg = c / op.groups;
     let (mean, var) = group_moments(sample, c, op.groups);
     // y = x·scale + shift per channel, with the group's statistics folded in.
+    // Group by group, so the loop over channels vectorises (a division `ch / cg` per channel
+    // did not, and cost more than the normalisation itself at L = 1).
     let mut scale = vec![0f32; c];
     let mut shift = vec![0f32; c];
-    for ch in 0..c {
-        let g = ch / cg;
-        scale[ch] = op.weight[ch] / (var[g] + 1e-5).sqrt();
-        shift[ch] = op.bias[ch] - mean[g] * scale[ch];
+    let per_group = scale.chunks_exact_mut(cg).zip(shift.chunks_exact_mut(cg));
+    let params = op.weight.chunks_exact(cg).zip(op.bias.chunks_exact(cg));
+    for (g, ((scale, shift), (weight, bias))) in per_group.zip(params).enumerate() {
+        let std = (var[g] + 1e-5).sqrt();
+        for (((s, t), &w), &b) in scale.iter_mut().zip(shift.iter_mut()).zip(weight).zip(bias) {
+            *s = w / std;
+            *t = b - mean[g] * *s;
+        }
     }
     for (drow, row) in dst.chunks_exact_mut(c).zip(sample.chunks_exact(c)) {
         for (((d, &x), &a), &b) in drow.iter_mut().zip(row).zip(&scale).zip(&shift) {
