@@ -41,6 +41,13 @@ pub const PARALLEL_MIN_MACS: usize = 1 << 20;
 /// the condition projections do few multiply-adds but read 0.8–1.5 MB, at one core's rate.
 pub const PARALLEL_MIN_BYTES: usize = 256 << 10;
 
+/// Shares of a split product per thread: more shares than threads, so that a thread that
+/// starts late (woken from sleep) or runs slow (a shared VM) leaves the shares it has not
+/// reached to the other, whose pool steals them. Paired in-process runs (each variant in turn,
+/// 200 rounds, median time ratio): 4 per thread 0.976 / 0.984 of 1 per thread at batch 1 of
+/// the paper config, 0.958 of the shipped default, 0.999 at batch 16; identical paths read 1.001.
+pub const SHARES_PER_THREAD: usize = 4;
+
 /// How packed weights are stored.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -188,9 +195,10 @@ impl PackedMatrix {
         if threads > 1
             && (m * depth.len() * n >= PARALLEL_MIN_MACS || streamed >= PARALLEL_MIN_BYTES)
         {
-            (0..threads)
+            let shares = np.min(SHARES_PER_THREAD * threads);
+            (0..shares)
                 .into_par_iter()
-                .for_each(|t| run(np * t / threads..np * (t + 1) / threads));
+                .for_each(|t| run(np * t / shares..np * (t + 1) / shares));
         } else {
             run(0..np)
         }
