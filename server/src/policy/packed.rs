@@ -9,8 +9,9 @@
 //!
 //! Blocking (BLIS-style, sized for a 48 KB L1 and 2 MB L2): `K` in blocks of [`KC`], `N` in
 //! panels of [`NR`] columns, `M` in tiles of [`MR`] rows; the packed layout is
-//! `[k block][panel][half][k in block][NR / 2]`: each half panel of a block is contiguous, so a
-//! pass over 16 columns reads its weights in order. The AVX-512 tile keeps `MR × NR` accumulators in 16
+//! `[panel][k block][half][k in block][NR / 2]`: each half panel of a block is contiguous, so a
+//! pass over 16 columns reads its weights in order, and a thread's share of the panels is one
+//! contiguous run of memory, read front to back. The AVX-512 tile keeps `MR × NR` accumulators in 16
 //! registers; the AVX2 + FMA tile does the same arithmetic as half panels × 4-row groups (bit for
 //! bit the AVX-512 result); other CPUs run the same blocking with portable loops.
 
@@ -96,9 +97,9 @@ impl PackedMatrix {
         assert_eq!(bias.len(), n, "bias is not N");
         let np = n.div_ceil(NR);
         let mut packed = Vec::with_capacity(np * NR * k);
-        for kb in (0..k).step_by(KC) {
-            let kc = KC.min(k - kb);
-            for p in 0..np {
+        for p in 0..np {
+            for kb in (0..k).step_by(KC) {
+                let kc = KC.min(k - kb);
                 for half in 0..2 {
                     let cols = p * NR + half * HALF..p * NR + (half + 1) * HALF;
                     for kk in kb..kb + kc {
@@ -268,21 +269,20 @@ impl PackedMatrix {
         depth: &'s Range<usize>,
         panels: &'s Range<usize>,
     ) -> impl Iterator<Item = Block> + 's {
-        let np = self.n.div_ceil(NR);
-        (0..self.k).step_by(KC).flat_map(move |kb| {
-            let kc = KC.min(self.k - kb);
-            // This block's share of `depth`: a contiguous run of its rows (maybe none).
-            let (lo, hi) = (kb.max(depth.start), (kb + kc).min(depth.end));
-            let panels = if lo < hi { panels.clone() } else { 0..0 };
-            // The packed layout is [k block][panel][half][k in block][HALF]; earlier blocks are
-            // full.
-            panels.map(move |panel| {
-                let first = kb * np * NR + panel * kc * NR + (lo - kb) * HALF;
-                Block {
+        let k = self.k;
+        panels.clone().flat_map(move |panel| {
+            (0..k).step_by(KC).filter_map(move |kb| {
+                let kc = KC.min(k - kb);
+                // This block's share of `depth`: a contiguous run of its rows (maybe none).
+                let (lo, hi) = (kb.max(depth.start), (kb + kc).min(depth.end));
+                // The packed layout is [panel][k block][half][k in block][HALF]; earlier
+                // blocks of a panel are full.
+                let first = panel * k * NR + kb * NR + (lo - kb) * HALF;
+                (lo < hi).then_some(Block {
                     panel,
                     rows: lo..hi,
                     halves: [first, first + kc * HALF],
-                }
+                })
             })
         })
     }
