@@ -12,6 +12,14 @@ fn naive(a: &[f32], rows: &[usize], w: &[f32], b: &[f32], k: usize, n: usize) ->
     out
 }
 
+/// The largest element-wise difference.
+fn max_abs_diff(x: &[f32], y: &[f32]) -> f32 {
+    x.iter()
+        .zip(y)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max)
+}
+
 #[test]
 fn matches_a_naive_product_on_ragged_shapes_with_overlapping_rows() {
     let mut rng = Rng::new(7);
@@ -31,11 +39,7 @@ fn matches_a_naive_product_on_ragged_shapes_with_overlapping_rows() {
                 WeightPrecision::F32 => 1e-4 * (k as f32).sqrt(),
                 WeightPrecision::Bf16 => 1e-2 * (k as f32).sqrt(),
             };
-            let err = got
-                .iter()
-                .zip(&want)
-                .map(|(g, w)| (g - w).abs())
-                .fold(0f32, f32::max);
+            let err = max_abs_diff(&got, &want);
             assert!(
                 err < tol,
                 "{m}×{k}×{n} {precision:?}: max error {err} ≥ {tol}"
@@ -83,11 +87,7 @@ fn the_intrinsics_and_portable_tiles_agree() {
     };
     let portable = tiles_with(Simd::Baseline, stream);
     let fast = tiles_with(Simd::detect(), stream);
-    let err = portable
-        .iter()
-        .zip(&fast)
-        .map(|(p, f)| (p - f).abs())
-        .fold(0f32, f32::max);
+    let err = max_abs_diff(&portable, &fast);
     assert!(err < 1e-3, "{err}");
     // 11 rows: groups of 4, 4, 3 when streaming, 6 and 5 when reusing the block.
     assert_eq!(
@@ -131,11 +131,7 @@ fn two_threads_give_the_one_thread_result_bit_for_bit() {
         let two = with_threads(2);
         assert_eq!(with_threads(1), two, "N = {n}");
         let want = naive(&a, &rows, &w, &b, k, n);
-        let err = two
-            .iter()
-            .zip(&want)
-            .map(|(x, y)| (x - y).abs())
-            .fold(0f32, f32::max);
+        let err = max_abs_diff(&two, &want);
         assert!(err < 1e-3, "N = {n}: max error {err}");
     }
 }
