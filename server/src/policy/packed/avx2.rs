@@ -16,6 +16,10 @@ pub(super) const STREAM_ROWS: usize = 4;
 /// shape of candle's gemm kernel, `x2x6`).
 pub(super) const REUSE_ROWS: usize = 6;
 const PREFETCH: usize = 32;
+/// K rows per turn of the loop. Paired in-process runs against one row per turn (the paper
+/// config, batch 1, median time ratio of 200 rounds): 0.966 / 0.981; 2 and 8 rows per turn
+/// were 1.7% and 1.2% slower than 4.
+const UNROLL: usize = 4;
 
 /// Loads 8 weights as f32 (bf16 widens by a 16-bit shift, which is exact).
 ///
@@ -69,22 +73,21 @@ unsafe fn half_tile<const R: usize, const STREAM: bool, W: Weight>(
             *row = t.a.as_ptr().add(t.rows[r0 + r] + t.kb);
         }
         let wp = w.as_ptr();
+        let kc = t.kc;
         // The next block's lines, spread evenly over this pass: `due` gains `lines` per K row
         // and pays `kc` per line asked for (no division in the loop).
         let (mut next, lines) = (next.0, next.1.div_ceil(64));
         let mut due = 0;
-        for kk in 0..t.kc {
-            if STREAM {
-                due += lines;
-                while due >= t.kc {
-                    _mm_prefetch::<_MM_HINT_T1>(next);
-                    next = next.wrapping_add(64);
-                    due -= t.kc;
-                }
-                // The first pass over a panel brings its weights from DRAM: ask ahead.
-                let ahead = wp.wrapping_add((kk + PREFETCH) * HALF) as *const i8;
-                _mm_prefetch::<_MM_HINT_T0>(ahead);
+        let mut ask_next = |k_rows: usize| {
+            due += k_rows * lines;
+            while due >= kc {
+                _mm_prefetch::<_MM_HINT_T1>(next);
+                next = next.wrapping_add(64);
+                due -= kc;
             }
+        };
+        // One K row of A times the row's 16 weights, into every accumulator.
+        let step = |acc: &mut [[__m256; 2]; R], kk: usize| {
             let w0 = load8(wp.add(kk * HALF));
             let w1 = load8(wp.add(kk * HALF + 8));
             for r in 0..R {
@@ -92,6 +95,31 @@ unsafe fn half_tile<const R: usize, const STREAM: bool, W: Weight>(
                 acc[r][0] = _mm256_fmadd_ps(x, w0, acc[r][0]);
                 acc[r][1] = _mm256_fmadd_ps(x, w1, acc[r][1]);
             }
+            // SAFETY: an empty asm block reads and writes nothing; the compiler must assume it
+            // touches memory, so the next row's loads are not hoisted above it (hoisted, the
+            // broadcasts of all the unrolled rows spilled to the stack).
+            std::arch::asm!("", options(nostack, preserves_flags));
+        };
+        // `UNROLL` K rows per turn, the prefetches' bookkeeping paid once for them all.
+        let turns = kc / UNROLL;
+        for kk in (0..turns).map(|turn| turn * UNROLL) {
+            if STREAM {
+                ask_next(UNROLL);
+                // The first pass over a panel brings its weights from DRAM: ask ahead.
+                let ahead = wp.wrapping_add((kk + PREFETCH) * HALF) as *const i8;
+                for line in (0..UNROLL * HALF * size_of::<W>()).step_by(64) {
+                    _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(line));
+                }
+            }
+            for u in 0..UNROLL {
+                step(&mut acc, kk + u);
+            }
+        }
+        for kk in turns * UNROLL..kc {
+            if STREAM {
+                ask_next(1);
+            }
+            step(&mut acc, kk);
         }
         for (r, acc) in acc.iter().enumerate() {
             _mm256_storeu_ps(c.add(r * ldc), acc[0]);
