@@ -66,7 +66,19 @@ def steps_of(sampler: str, timesteps: int) -> int:
     return timesteps if sampler == "ddpm" else int(sampler.split(":")[1])
 
 
-def plot(rows: list[dict], path: pathlib.Path) -> None:
+def reference(path: pathlib.Path, a: argparse.Namespace) -> dict:
+    """A reference policy's results on the sweep's protocol (checked), as a row of the JSON."""
+    res = json.loads((path / "results.json").read_text())
+    seeds = sorted(int(s) for s in res["overall"]["per_seed"])
+    n = res["overall"]["n"]
+    if seeds != sorted(a.seeds) or n != a.episodes * len(seeds) * len(res["tasks"]):
+        raise SystemExit(f"{path}: seeds {seeds} and {n} episodes are not this sweep's protocol")
+    avg = res["overall"]
+    return {"policy": res["policy"], "success": avg["rate"], "ci": avg["ci"], "episodes": n,
+            "source": str(path.relative_to(REPO) if path.is_relative_to(REPO) else path)}
+
+
+def plot(rows: list[dict], refs: list[dict], path: pathlib.Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -85,6 +97,9 @@ def plot(rows: list[dict], path: pathlib.Path) -> None:
                    [100 * (p["ci"][1] - p["success"]) for p in pts]]
             ax.errorbar(x, y, yerr=err, marker=marker, linestyle=style, capsize=3,
                         label=f"{family} ({weights})")
+    for ref, color in zip(refs, ("tab:gray", "black")):
+        ax.axhline(100 * ref["success"], color=color, linestyle="--", linewidth=1,
+                   label=f"{ref['policy']} policy ({100 * ref['success']:.1f}%)")
     ax.set_xscale("log")
     ax.set_xlabel("denoising steps per replan")
     ax.set_ylabel("MT10 average success (%)")
@@ -106,10 +121,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", type=pathlib.Path, default=REPO / "runs/sampler-sweep")
+    p.add_argument("--references", type=pathlib.Path, nargs="*",
+                   default=[REPO / "docs/results/mt10-ref-random", REPO / "docs/results/mt10-ref-expert"],
+                   help="results of reference policies on the same seeds and episodes "
+                        "(skilldiffuser-eval mt10 --policy random|expert), drawn beside the sweep")
     p.add_argument("--fresh", action="store_true", help="re-run evaluations already on disk")
     a = p.parse_args(argv)
     diffusion = json.loads((a.checkpoint / "config.json").read_text())["model"]["diffusion"]
     timesteps = diffusion["schedule"]["timesteps"]
+    refs = [reference(r, a) for r in a.references]
     rows = []
     plan = [(s.split("@")[0], s.split("@")[1]) if "@" in s else (s, w)
             for w in a.weights for s in a.samplers if "@" not in s or w == a.weights[0]]
@@ -130,9 +150,10 @@ def main(argv: list[str] | None = None) -> int:
     a.out.mkdir(parents=True, exist_ok=True)
     doc = {"checkpoint": str(a.checkpoint.relative_to(REPO) if a.checkpoint.is_relative_to(REPO)
                              else a.checkpoint),
-           "seeds": a.seeds, "episodes_per_task_per_seed": a.episodes, "rows": rows}
+           "seeds": a.seeds, "episodes_per_task_per_seed": a.episodes, "rows": rows,
+           "references": refs}
     (a.out / "success_vs_steps.json").write_text(json.dumps(doc, indent=2) + "\n")
-    plot(rows, a.out / "success_vs_steps.png")
+    plot(rows, refs, a.out / "success_vs_steps.png")
     print(f"[sweep] wrote {a.out / 'success_vs_steps.json'} and success_vs_steps.png")
     return 0
 
